@@ -1,0 +1,30 @@
+"""The `valve` command: the front door for the three jobs (run, analyze, dry run)."""
+
+from __future__ import annotations
+
+import typer
+
+app = typer.Typer(
+    name="valve",
+    help="Robotic valve turning with reaction-torque feedback: run trials, analyse logs, dry-run in simulation.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+@app.callback()
+def _root() -> None:
+    """Robotic valve turning with reaction-torque feedback."""
+
+
+@app.command()
+def version() -> None:
+    """Print the software version."""
+    from runner import __version__
+
+    typer.echo(__version__)
+
+
+def main() -> None:
+    app()
