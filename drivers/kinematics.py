@@ -1,0 +1,267 @@
+"""Kinova Gen3 7-DoF kinematics (classical DH), the tool point, eq. 20 and eq. 29.
+
+DH table (../reference/hardware.md, checked against Kinova's URDF): T_i = Rz(θ_i)·Tz(d_i)·Rx(α_i)
+(all a_i = 0), preceded by a fixed base → 0 rotation Rx(π). Joint i turns about z of frame i−1.
+Joint 7's axis is anti-parallel to the end-effector (and tool) z axis: q̇7 > 0 spins the tool about
+its own −z. The tool point lies on that axis, `tool_offset_m` along the flange z (Robotiq 2F-85:
+0.12 m), so spinning joint 7 does not move it.
+
+Misalignment convention (used throughout the project): the tilt angles are the projections of z_G
+onto the valve's yz and xz planes, θx = atan2(−z_y, z_z) (roll about x_V), θy = atan2(z_x, z_z)
+(pitch about y_V). With z_G ∝ (n1, n2, 1): θy = atan(n1), θx = −atan(n2), exactly invertible.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+N_JOINTS = 7
+ROBOTIQ_2F85_OFFSET_M = 0.120
+
+_D = np.array([-0.2848, -0.0118, -0.4208, -0.0128, -0.3143, 0.0, -0.1674])  # d_i (m)
+_THETA0 = np.array([0.0, math.pi, math.pi, math.pi, math.pi, math.pi, math.pi])  # θ_i = q_i + offset
+_ALPHA = np.array([math.pi / 2] * 6 + [math.pi])
+
+# Position limits (rad); joints 1, 3, 5, 7 are continuous.
+JOINT_LIMITS_RAD = np.radians(
+    [[-np.inf, np.inf], [-128.9, 128.9], [-np.inf, np.inf], [-147.8, 147.8],
+     [-np.inf, np.inf], [-120.3, 120.3], [-np.inf, np.inf]]
+)  # fmt: skip
+JOINT_SPEED_LIMITS_RAD_S = np.radians([80.0, 80.0, 80.0, 80.0, 70.0, 70.0, 70.0])
+# Kinova's Home is (0, 15, 180, 230, 0, 55, 90)° in the arm's [0, 360) readout; joint 4 is limited, so −130°.
+HOME_Q_RAD = np.radians([0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0])
+
+# Damped least squares near singularities (Nakamura & Hanafusa; Chiaverini's σ_min schedule).
+_DLS_SIGMA_MIN = 0.04
+_DLS_LAMBDA_MAX = 0.04
+
+
+def _as_q(q: Sequence[float]) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    if q.shape != (N_JOINTS,):
+        raise ValueError(f"q must have shape (7,), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError(f"q must be finite, got {q}")
+    return q
+
+
+_LIMITED = np.isfinite(JOINT_LIMITS_RAD[:, 1])
+
+
+def wrap_limited_joints(q: np.ndarray) -> np.ndarray:
+    """Joints with position limits to (−π, π]; continuous joints keep their turns."""
+    out = np.array(q, dtype=float)
+    out[_LIMITED] = np.pi - np.mod(np.pi - out[_LIMITED], 2.0 * np.pi)
+    return out
+
+
+def check_joint_limits(q_rad: np.ndarray, *, margin_rad: float = 0.0) -> None:
+    """Raise ValueError naming the first joint outside its limits (less a margin)."""
+    lo, hi = JOINT_LIMITS_RAD[:, 0] + margin_rad, JOINT_LIMITS_RAD[:, 1] - margin_rad
+    bad = np.flatnonzero((q_rad < lo) | (q_rad > hi))
+    if bad.size:
+        j = int(bad[0])
+        raise ValueError(
+            f"joint {j + 1} at {math.degrees(q_rad[j]):.1f}° is outside its limits "
+            f"±{math.degrees(JOINT_LIMITS_RAD[j, 1]):.1f}° (margin {math.degrees(margin_rad):.1f}°)"
+        )
+
+
+def _chain_scalar(q: np.ndarray, tool_offset_m: float) -> tuple[list, list, list, list]:
+    """Walk the DH chain in scalars: joint axes, joint origins, the tool's rotation columns and position.
+
+    With a_i = 0, T_i = Rz(θ)·Tz(d)·Rx(α) only mixes the previous frame's x and y columns and moves
+    along its z, so each step costs a few multiplications (numpy on 3-vectors is ~50× slower here).
+    """
+    x, y, z = (1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)  # base → 0: Rx(π)
+    p = (0.0, 0.0, 0.0)
+    axes, origins = [], []
+    for i, qi in enumerate(q.tolist()):
+        axes.append(z)
+        origins.append(p)
+        th = qi + _THETA0_L[i]
+        c, s, d = math.cos(th), math.sin(th), _D_L[i]
+        p = (p[0] + d * z[0], p[1] + d * z[1], p[2] + d * z[2])
+        cx = (c * x[0] + s * y[0], c * x[1] + s * y[1], c * x[2] + s * y[2])
+        sx = (s * x[0] - c * y[0], s * x[1] - c * y[1], s * x[2] - c * y[2])
+        if _HALF_PI_ROW[i]:  # α = π/2: x' = c·x + s·y, y' = z, z' = s·x − c·y
+            x, y, z = cx, z, sx
+        else:  # α = π: x' = c·x + s·y, y' = s·x − c·y, z' = −z
+            x, y, z = cx, sx, (-z[0], -z[1], -z[2])
+    p = (p[0] + tool_offset_m * z[0], p[1] + tool_offset_m * z[1], p[2] + tool_offset_m * z[2])
+    return axes, origins, [x, y, z], list(p)
+
+
+_D_L = _D.tolist()
+_THETA0_L = _THETA0.tolist()
+_HALF_PI_ROW = [a == math.pi / 2 for a in _ALPHA.tolist()]
+
+
+def _chain(q: np.ndarray, tool_offset_m: float) -> tuple[list, list, np.ndarray]:
+    """Joint axes and origins (lists of 3-tuples, base frame) and the base → tool transform."""
+    axes, origins, cols, p = _chain_scalar(q, tool_offset_m)
+    tool = np.empty((4, 4))
+    tool[:3, :3] = np.array(cols).T
+    tool[:3, 3] = p
+    tool[3] = (0.0, 0.0, 0.0, 1.0)
+    return axes, origins, tool
+
+
+def forward_kinematics(q: Sequence[float], tool_offset_m: float = 0.0) -> np.ndarray:
+    """Base → tool frame (4×4): the flange (end effector) moved `tool_offset_m` along its z."""
+    return _chain(_as_q(q), float(tool_offset_m))[2]
+
+
+def _jacobian_from_chain(axes: list, origins: list, tool: np.ndarray) -> np.ndarray:
+    px, py, pz = tool[:3, 3].tolist()
+    cols = []
+    for (ax, ay, az), (ox, oy, oz) in zip(axes, origins, strict=True):
+        rx, ry, rz = px - ox, py - oy, pz - oz
+        cols.append((ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx, ax, ay, az))  # [z × (p − o); z]
+    return np.array(cols).T
+
+
+def geometric_jacobian(q: Sequence[float], tool_offset_m: float = 0.0) -> np.ndarray:
+    """6×7 geometric Jacobian at the tool point: rows [v; ω] in the base frame."""
+    return _jacobian_from_chain(*_chain(_as_q(q), float(tool_offset_m)))
+
+
+def kinematics(q: Sequence[float], tool_offset_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Both the base → tool transform and the Jacobian, from one pass over the chain."""
+    axes, origins, tool = _chain(_as_q(q), float(tool_offset_m))
+    return tool, _jacobian_from_chain(axes, origins, tool)
+
+
+def dls_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with a·x ≈ b: the exact solve when a is well conditioned, damped near a singularity."""
+    u, sv, vt = np.linalg.svd(a)
+    smin = sv[-1]
+    lam2 = 0.0 if smin >= _DLS_SIGMA_MIN else (1.0 - (smin / _DLS_SIGMA_MIN) ** 2) * _DLS_LAMBDA_MAX**2
+    return vt.T @ ((sv / (sv * sv + lam2)) * (u.T @ b))
+
+
+def joint_velocities(
+    q: Sequence[float],
+    omega_in_base: Sequence[float],
+    spin_rate: float,
+    tool_offset_m: float = 0.0,
+    *,
+    jacobian: np.ndarray | None = None,
+) -> np.ndarray:
+    """Eq. 20: q̇ (rad/s) that turns the tool at ω^R (rad/s, base frame) about a fixed tool point,
+    while joint 7 spins the gripper at `spin_rate` about its own +z.
+
+    Joint 7 is anti-parallel to the tool z, so q̇7 = −spin_rate. Joints 1–6 solve the reduced
+    Jacobian for [0; ω^R] less joint 7's linear contribution (zero when the tool is on its axis),
+    so the tool's total angular velocity is ω^R + spin_rate·z_tool, as in the paper.
+    """
+    omega = np.asarray(omega_in_base, dtype=float)
+    if omega.shape != (3,) or not np.all(np.isfinite(omega)):
+        raise ValueError(f"omega_in_base must be 3 finite values, got {omega_in_base!r}")
+    if not math.isfinite(spin_rate):
+        raise ValueError(f"spin_rate must be finite, got {spin_rate!r}")
+    jac = geometric_jacobian(q, tool_offset_m) if jacobian is None else jacobian
+    qd7 = -float(spin_rate)
+    rhs = np.empty(6)
+    rhs[:3] = -jac[:3, 6] * qd7
+    rhs[3:] = omega
+    qd = np.empty(N_JOINTS)
+    qd[:6] = dls_solve(jac[:, :6], rhs)  # eq. 20, guarded
+    qd[6] = qd7
+    return qd
+
+
+def gripper_in_valve(t_tool_in_base: np.ndarray, t_valve_in_base: np.ndarray) -> np.ndarray:
+    """T_G^V (eq. 29): the tool (gripper) frame in the valve frame, from FK and the valve pose."""
+    r, p = t_valve_in_base[:3, :3], t_valve_in_base[:3, 3]
+    out = np.empty((4, 4))
+    out[:3, :3] = r.T @ t_tool_in_base[:3, :3]
+    out[:3, 3] = r.T @ (t_tool_in_base[:3, 3] - p)
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def misalignment_from_rotation(r_gripper_in_valve: np.ndarray) -> tuple[float, float]:
+    """(n1, n2) from R_G^V's third column divided by its third component (eq. 1, hardware section)."""
+    z0, z1, z2 = (float(v) for v in r_gripper_in_valve[:3, 2])
+    if not z2 > 1e-9:
+        raise ValueError(f"tool axis has z_V component {z2:.3g}: the gripper does not face the valve")
+    return z0 / z2, z1 / z2
+
+
+def tilt_from_n(n1: float, n2: float) -> tuple[float, float]:
+    """(θx, θy) in rad from n (the convention in the module doc)."""
+    return -math.atan(n2), math.atan(n1)
+
+
+def n_from_tilt(tilt_x_rad: float, tilt_y_rad: float) -> tuple[float, float]:
+    """(n1, n2) from (θx, θy) in rad; inverse of tilt_from_n."""
+    return math.tan(tilt_y_rad), -math.tan(tilt_x_rad)
+
+
+def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """R = Rz(yaw)·Ry(pitch)·Rx(roll) (extrinsic X-Y-Z, as Kortex reports tool poses), rad."""
+    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
+                              math.cos(yaw), math.sin(yaw))  # fmt: skip
+    return np.array(
+        [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+         [-sp, cp * sr, cp * cr]]
+    )  # fmt: skip
+
+
+def transform(rotation: np.ndarray, position: Sequence[float]) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = rotation
+    t[:3, 3] = position
+    return t
+
+
+def rotation_error(r_target: np.ndarray, r_actual: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (base frame) that turns r_actual into r_target."""
+    r = r_target @ r_actual.T
+    cos = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
+    angle = math.acos(cos)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if angle < 1e-9:
+        return 0.5 * w
+    if math.pi - angle < 1e-6:  # near π the skew part vanishes: use the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+        axis *= np.sign(np.where(np.abs(w) > 1e-12, w, 1.0))
+        return angle * axis / np.linalg.norm(axis)
+    return angle * w / (2.0 * math.sin(angle))
+
+
+def inverse_kinematics(
+    t_target_in_base: np.ndarray,
+    q_seed: Sequence[float],
+    tool_offset_m: float = 0.0,
+    *,
+    tol_m: float = 1e-6,
+    tol_rad: float = 1e-6,
+    max_iter: int = 200,
+) -> np.ndarray:
+    """Joint angles placing the tool at a target pose, by damped Newton steps from q_seed.
+
+    The seventh degree of freedom stays near the seed (the minimum-norm step). Raises ValueError
+    when the target is not reached (out of reach, or past a joint limit).
+    """
+    q = _as_q(q_seed).copy()
+    for _ in range(max_iter):
+        tool, jac = kinematics(q, tool_offset_m)
+        err = np.concatenate([t_target_in_base[:3, 3] - tool[:3, 3],
+                              rotation_error(t_target_in_base[:3, :3], tool[:3, :3])])  # fmt: skip
+        if np.linalg.norm(err[:3]) < tol_m and np.linalg.norm(err[3:]) < tol_rad:
+            q = wrap_limited_joints(q)
+            check_joint_limits(q)
+            return q
+        step = jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), err)
+        scale = min(1.0, 0.3 / max(1e-12, float(np.max(np.abs(step)))))  # at most 0.3 rad a step
+        q += scale * step
+    raise ValueError(
+        f"IK did not converge: position error {np.linalg.norm(err[:3]) * 1000:.1f} mm, "
+        f"orientation error {math.degrees(np.linalg.norm(err[3:])):.2f}° (target out of reach?)"
+    )

@@ -1,0 +1,241 @@
+"""The haptic update law (eqs. 14–19 and 30) and its Lyapunov bookkeeping (eqs. 24–25, 28).
+
+Pure functions, numbers in and numbers out. Vectors are in the valve frame {V} unless a name says
+otherwise. τ is the torque the gripper applies to the valve (eq. 13's sign, what the sensor under
+the valve measures; see drivers/sim/valve.py). n = (n1, n2) parameterises z_G = (n1, n2, 1)/σ.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+_E_Z = np.array([0.0, 0.0, 1.0])
+_X_V = np.array([1.0, 0.0, 0.0])
+
+
+def _n(n: Sequence[float]) -> tuple[float, float]:
+    if len(n) != 2:
+        raise ValueError(f"n must have 2 components, got {len(n)}")
+    n1, n2 = float(n[0]), float(n[1])
+    if not (math.isfinite(n1) and math.isfinite(n2)):
+        raise ValueError(f"n must be finite, got {tuple(n)!r}")
+    return n1, n2
+
+
+def _tau(tau: Sequence[float]) -> np.ndarray:
+    t = np.asarray(tau, dtype=float)
+    if t.shape != (3,):
+        raise ValueError(f"tau must have 3 components, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"tau must be finite, got {t}")
+    return t
+
+
+def _beta(beta: float) -> float:
+    if not (math.isfinite(beta) and beta > 0.0):
+        raise ValueError(f"beta must be a finite number > 0, got {beta!r}")
+    return float(beta)
+
+
+def project_torque(tau_in_valve: Sequence[float]) -> np.ndarray:
+    """Eq. 30: diag(1, 1, 0)·τ — drop τ_z, which the freely turning valve cannot hold."""
+    t = _tau(tau_in_valve)
+    return np.array([t[0], t[1], 0.0])
+
+
+def gripper_axis(n: Sequence[float]) -> np.ndarray:
+    """z_G (eq. 1)."""
+    n1, n2 = _n(n)
+    return np.array([n1, n2, 1.0]) / math.sqrt(n1 * n1 + n2 * n2 + 1.0)
+
+
+def axis_rate(n: Sequence[float], tau: Sequence[float], beta: float) -> np.ndarray:
+    """ż_G = −β τ × z_G (eq. 14)."""
+    return -_beta(beta) * np.cross(_tau(tau), gripper_axis(n))
+
+
+def frame_rates(n: Sequence[float], z_dot: np.ndarray) -> np.ndarray:
+    """Ṙ_G = [ẋ_G ẏ_G ż_G] (eqs. 15–17) for the frame of eq. 2 moving with ż_G."""
+    z = gripper_axis(n)
+    y_tilde = np.cross(z, _X_V)
+    norm = float(np.linalg.norm(y_tilde))
+    y = y_tilde / norm
+    y_tilde_dot = np.cross(z_dot, _X_V)  # ẋ_V = 0
+    y_dot = (y_tilde_dot - y * float(y @ y_tilde_dot)) / norm  # eq. 15
+    x_dot = np.cross(y_dot, z) + np.cross(y, z_dot)  # eq. 16
+    return np.column_stack([x_dot, y_dot, z_dot])  # eq. 17
+
+
+def gripper_frame(n: Sequence[float]) -> np.ndarray:
+    """R_G = [x_G y_G z_G] (eqs. 2–3)."""
+    z = gripper_axis(n)
+    y = np.cross(z, _X_V)
+    y /= np.linalg.norm(y)
+    return np.column_stack([np.cross(y, z), y, z])
+
+
+def angular_velocity_in_valve(n: Sequence[float], tau: Sequence[float], beta: float) -> np.ndarray:
+    """Ω^∨ with Ω̂ = Ṙ_G R_Gᵀ (eqs. 14–18), in {V} (rad/s).
+
+    For R = [x y z], the vee of Ṙ Rᵀ's skew part is ½ Σ r_i × ṙ_i. Written out in scalars: this
+    runs every control tick, and numpy's overhead on 3-vectors would dominate it.
+    """
+    n1, n2 = _n(n)
+    t0, t1, t2 = _tau(tau).tolist()
+    b = _beta(beta)
+    s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    z = (n1 / s, n2 / s, 1.0 / s)
+    zd = (-b * (t1 * z[2] - t2 * z[1]), -b * (t2 * z[0] - t0 * z[2]), -b * (t0 * z[1] - t1 * z[0]))  # eq. 14
+    # ỹ = z × x_V = (0, z3, −z2); its rate (ż × x_V) = (0, ż3, −ż2)                            (eq. 15)
+    norm = math.hypot(z[2], z[1])
+    y = (0.0, z[2] / norm, -z[1] / norm)
+    ytd = (0.0, zd[2], -zd[1])
+    proj = y[1] * ytd[1] + y[2] * ytd[2]
+    yd = (0.0, (ytd[1] - y[1] * proj) / norm, (ytd[2] - y[2] * proj) / norm)
+    x = _cross(y, z)
+    xd = tuple(a + b_ for a, b_ in zip(_cross(yd, z), _cross(y, zd), strict=True))  # eq. 16
+    w = [0.0, 0.0, 0.0]
+    for r, rd in ((x, xd), (y, yd), (z, zd)):  # eqs. 17–18
+        c = _cross(r, rd)
+        w[0] += 0.5 * c[0]
+        w[1] += 0.5 * c[1]
+        w[2] += 0.5 * c[2]
+    return np.array(w)
+
+
+def _cross(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def angular_velocity_in_base(omega_in_valve: np.ndarray, r_valve_in_base: np.ndarray) -> np.ndarray:
+    """ω^R (eq. 19): Ω^∨ from {V} coordinates to the robot base {R}.
+
+    The paper writes (R_R^V)ᵀ Ω^∨ with R_R^V mapping {R} to {V} coordinates; its transpose is the
+    valve's orientation in the base, which is what the protocol gives.
+    """
+    return r_valve_in_base @ omega_in_valve
+
+
+def misalignment_rate(n: Sequence[float], tau: Sequence[float], beta: float) -> np.ndarray:
+    """ṅ implied by eq. 14 for a torque already in {V} (the caller applies eq. 30).
+
+    From n_i = z_i / z_3: ṅ_i = (ż_i z_3 − z_i ż_3) / z_3².
+    """
+    n1, n2 = _n(n)
+    t = _tau(tau)
+    b = _beta(beta)
+    s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    z0, z1, z2 = n1 / s, n2 / s, 1.0 / s
+    # ż = −β τ × z  (eq. 14)
+    zd0 = -b * (t[1] * z2 - t[2] * z1)
+    zd1 = -b * (t[2] * z0 - t[0] * z2)
+    zd2 = -b * (t[0] * z1 - t[1] * z0)
+    return np.array([(zd0 * z2 - z0 * zd2) / (z2 * z2), (zd1 * z2 - z1 * zd2) / (z2 * z2)])
+
+
+def lyapunov(n: Sequence[float]) -> float:
+    """V = ½ nᵀn (eq. 24)."""
+    n1, n2 = _n(n)
+    return 0.5 * (n1 * n1 + n2 * n2)
+
+
+def lyapunov_rate(n: Sequence[float], n_dot: Sequence[float]) -> float:
+    """V̇ = nᵀṅ (eq. 25)."""
+    n1, n2 = _n(n)
+    return n1 * float(n_dot[0]) + n2 * float(n_dot[1])
+
+
+def lyapunov_rate_closed_form(n: Sequence[float], theta: float, *, beta: float, krr: float) -> float:
+    """V̇ along the spring model, corrected (docs/model.md): −2βk r_G r_V √ρ3 ρ4² / (ρ1 ρ2).
+
+    The paper's eq. 43 carries one factor √ρ3 too many (so do eqs. 41–42); the sign, and so the
+    stability argument, is unaffected.
+    """
+    n1, n2 = _n(n)
+    r1 = math.sqrt(n2 * n2 + 1.0)
+    r3 = n1 * n1 + n2 * n2 + 1.0
+    c, s = math.cos(theta), math.sin(theta)
+    r2 = math.sqrt(c * c * (n2 * n2 + 1.0) ** 2 + (s * math.sqrt(r3) - n1 * n2 * c) ** 2)
+    r4 = n1 * c + n2 * s * math.sqrt(r3)
+    return -2.0 * _beta(beta) * krr * math.sqrt(r3) * r4 * r4 / (r1 * r2)
+
+
+def rotation_integral(
+    n: Sequence[float], *, beta: float, k: float, r_g: float, r_v: float, spin_rate: float,
+    samples: int = 720,
+) -> float:  # fmt: skip
+    """∫ V̇ dt over one gripper revolution T = 2π/|ω^G| with n held fixed (condition (v), eq. 28).
+
+    Computed from first principles: the spring model's torque through the law, V̇ = nᵀṅ.
+    """
+    from drivers.sim.valve import gripper_torque
+
+    if not (math.isfinite(spin_rate) and spin_rate != 0.0):
+        raise ValueError(f"spin_rate must be finite and non-zero, got {spin_rate!r}")
+    n1, n2 = _n(n)
+    period = 2.0 * math.pi / abs(spin_rate)
+    thetas = np.linspace(0.0, 2.0 * math.pi, samples, endpoint=False)
+    vdot = [
+        lyapunov_rate((n1, n2), misalignment_rate((n1, n2), gripper_torque(th, n1, n2, k=k, r_g=r_g, r_v=r_v), beta))
+        for th in thetas
+    ]
+    return float(np.mean(vdot)) * period  # periodic integrand: the rectangle rule is spectrally exact
+
+
+def rotation_integral_bound(n: Sequence[float], *, beta: float, krr: float, spin_rate: float) -> float:
+    """A proven upper bound on the per-revolution integral: −2π β k r_G r_V ‖n‖² / |ω^G|.
+
+    (Γ ≥ 2βk r_G r_V / ρ1² for every θ, and the mean of (n1 cos θ + n2 √ρ3 sin θ)² is
+    (n1² + n2² ρ3)/2 = ‖n‖² ρ1²/2; docs/model.md.) The paper's γ = π‖n‖²/ω^G lacks the factor
+    2βk r_G r_V.
+    """
+    n1, n2 = _n(n)
+    return -2.0 * math.pi * _beta(beta) * krr * (n1 * n1 + n2 * n2) / abs(spin_rate)
+
+
+# -- one control step: eq. 29 → eq. 30 → eqs. 14–19 → eq. 20 -------------------------------------
+
+
+class HapticStep:
+    """What one control step computed (plain attributes: this is built at up to 1 kHz)."""
+
+    __slots__ = ("n", "omega_base_rad_s", "qd_rad_s", "t_gripper_in_valve", "tau_in_valve_nm", "v", "v_dot")
+
+    def __init__(self, n, tau_in_valve_nm, omega_base_rad_s, qd_rad_s, v, v_dot, t_gripper_in_valve) -> None:
+        self.t_gripper_in_valve = t_gripper_in_valve  # T_G^V from FK (eq. 29)
+        self.n = n
+        self.tau_in_valve_nm = tau_in_valve_nm
+        self.omega_base_rad_s = omega_base_rad_s
+        self.qd_rad_s = qd_rad_s
+        self.v = v
+        self.v_dot = v_dot
+
+
+def haptic_step(
+    q_rad: np.ndarray,
+    torque_in_valve_nm: np.ndarray,
+    t_valve_in_base: np.ndarray,
+    *,
+    beta: float,
+    spin_rate: float,
+    tool_offset_m: float,
+) -> HapticStep:
+    """Joint rates for one tick of the law, from the measured joints and the measured torque.
+
+    n comes from FK (eq. 29, the paper's hardware route), so kinematic error reaches the law as
+    it does on the robot; τ is projected by eq. 30 before it enters eq. 14.
+    """
+    from drivers import kinematics as kin
+
+    tool, jac = kin.kinematics(q_rad, tool_offset_m)
+    t_gv = kin.gripper_in_valve(tool, t_valve_in_base)  # eq. 29
+    n = kin.misalignment_from_rotation(t_gv[:3, :3])
+    tau = project_torque(torque_in_valve_nm)  # eq. 30
+    omega_v = angular_velocity_in_valve(n, tau, beta)  # eqs. 14–18
+    omega_r = angular_velocity_in_base(omega_v, t_valve_in_base[:3, :3])  # eq. 19
+    qd = kin.joint_velocities(q_rad, omega_r, spin_rate, tool_offset_m, jacobian=jac)  # eq. 20
+    n_dot = misalignment_rate(n, tau, beta)
+    return HapticStep(n, tau, omega_r, qd, lyapunov(n), lyapunov_rate(n, n_dot), t_gv)
