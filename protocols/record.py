@@ -98,6 +98,7 @@ TOPICS: dict[str, Topic] = {
                 "V_dot": _NUM,  # nᵀṅ (eq. 25) along the law's ṅ
                 "beta": _NUM,  # rotational admittance used this tick, rad/(N·m·s)
                 "omega_base_rad_s": _vec(3),  # ω^R (eq. 19)
+                "tau_radius_filtered_nm": _NUM,  # ‖τ_xy‖ after the loop's causal low-pass (stop criterion)
             },
             "Haptic update law state, one per control tick",
         ),
@@ -127,8 +128,8 @@ TOPICS: dict[str, Topic] = {
         Topic(
             JOINT_COMMAND,
             "valve.JointCommand",
-            {"t_s": _NUM, "mode": _STR, "qd_rad_s": _vec(7)},
-            "Joint velocity command sent to the arm (mode: velocity or position)",
+            {"t_s": _NUM, "mode": _STR, "qd_rad_s": _vec(7), "q_rad": _vec(7)},
+            "Joint command: the velocity, and the position target it integrates to (sent in position mode)",
         ),
         Topic(
             LOOP_TIMING,
