@@ -26,5 +26,10 @@ def version() -> None:
     typer.echo(__version__)
 
 
+from runner import cli_run  # noqa: E402
+
+cli_run.register(app)
+
+
 def main() -> None:
     app()

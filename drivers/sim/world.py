@@ -1,0 +1,197 @@
+"""The simulated valve world: a valve at T_V^R, the spring contact model, and an F/T sensor under it.
+
+The world reads the *true* tool pose from the simulated arm, so kinematic calibration error and
+joint compliance show up in the torques exactly as they would on hardware. The sensor adds the
+ATI Mini40's noise, bias and saturation from a seeded generator: a run is reproducible.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers import kinematics as kin
+from drivers.base import STATUS_OK, SensorHealth, WrenchSample
+from drivers.clock import Clock
+from drivers.sim.arm import SimArm
+from drivers.sim.valve import gripper_torque, spin_angle
+from drivers.wrench import SensorMountFrame, valve_to_sensor
+
+# RDT status bit for saturation / A/D error (hardware.md §2), reused so the runner's checks agree.
+STATUS_SATURATED = 0x80020000
+_FT_INTERNAL_RATE_HZ = 7000
+_NO_WRENCH = np.zeros(6)
+_NO_WRENCH.flags.writeable = False
+
+
+@dataclass(frozen=True, slots=True)
+class ContactParams:
+    k_n_per_m: float
+    r_g_m: float
+    r_v_m: float
+    capture_radius_m: float = 0.01  # the grasp holds the valve only if the tool point is this close
+
+
+class ValveWorld:
+    """Contact between the simulated gripper and a freely turning valve (eqs. 1–13)."""
+
+    def __init__(
+        self, arm: SimArm, t_valve_in_base: np.ndarray, contact: ContactParams, mount: SensorMountFrame
+    ) -> None:
+        self.arm = arm
+        self.t_valve_in_base = np.asarray(t_valve_in_base, dtype=float)
+        self.contact = contact
+        self.mount = mount
+        self.in_contact = False
+
+    def wrench_on_valve(self) -> tuple[np.ndarray, np.ndarray]:
+        """(F, τ) the gripper applies to the valve, in {V}, τ about the valve origin."""
+        if self.arm.gripper_closed_fraction < 0.5:
+            self._set_contact(False)
+            return np.zeros(3), np.zeros(3)
+        t_gv = kin.gripper_in_valve(self.arm.true_tool_pose(), self.t_valve_in_base)
+        p_g = t_gv[:3, 3]
+        if float(np.linalg.norm(p_g)) > self.contact.capture_radius_m or t_gv[2, 2] <= 0.0:
+            self._set_contact(False)
+            return np.zeros(3), np.zeros(3)
+        n1, n2, theta = spin_angle(t_gv[:3, :3])
+        c = self.contact
+        tau = gripper_torque(theta, n1, n2, k=c.k_n_per_m, r_g=c.r_g_m, r_v=c.r_v_m, p_g=p_g)  # eq. 13
+        force = 2.0 * c.k_n_per_m * p_g  # f⁺ + f⁻ (eqs. 11–12)
+        self._set_contact(True, force, tau, p_g)
+        return force, tau
+
+    def _set_contact(self, on: bool, force=None, tau=None, p_g=None) -> None:
+        """Hand the arm the wrench that deflects it: the contact torque, −τ on the gripper.
+
+        Only the torque: the force 2k·p_G that eqs. 11–12 give for an off-centre grip is carried by
+        the valve's mount, not by the arm's joints. (Feeding it to the joints as well couples the
+        1.5 kN/m-order contact springs to a ~1.6 kN/m-order arm and the one-tick-lagged quasi-static
+        iteration diverges; the torque loop's gain, 2k·r_G·r_V / 400 N·m/rad ≈ 0.003, is tiny.)
+        """
+        self.in_contact = on
+        if not on:
+            self.arm.external_wrench_in_base = _NO_WRENCH
+            return
+        r = self.t_valve_in_base[:3, :3]
+        self.arm.external_wrench_in_base = np.concatenate([np.zeros(3), r @ -tau])
+
+    def sensor_reading(self) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free (force, torque) in the sensor frame."""
+        return valve_to_sensor(*self.wrench_on_valve(), self.mount)
+
+
+@dataclass(frozen=True, slots=True)
+class SensorNoise:
+    force_sigma_n: float = 0.015
+    torque_sigma_nm: float = 0.0006
+    force_bias_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    torque_bias_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    saturation_force_n: float = 40.0
+    saturation_torque_nm: float = 2.0
+
+
+class SimWrenchSensor:
+    """A simulated Mini40 implementing `drivers.base.WrenchSensor`.
+
+    rate_hz = 0 gives one sample per distinct clock time (one per control tick); a positive rate
+    gives every sample that falls due between two reads, each with its own noise.
+    """
+
+    def __init__(
+        self,
+        clock: Clock,
+        world: ValveWorld,
+        *,
+        noise: SensorNoise | None = None,
+        rate_hz: float = 0.0,
+        seed: int = 0,
+        stale_after_s: float = 0.05,
+        buffer_len: int = 100_000,
+    ) -> None:
+        self._clock = clock
+        self._world = world
+        self._noise = noise or SensorNoise()
+        self._rate_hz = float(rate_hz)
+        self._rng = np.random.default_rng(seed)
+        self._stale_ns = int(stale_after_s * 1e9)
+        self._buffer: deque[WrenchSample] = deque(maxlen=buffer_len)
+        self._latest: WrenchSample | None = None
+        self._last_t_ns: int | None = None
+        self._seq = 0
+        self._t0_ns = clock.now_ns()
+        n = self._noise
+        self._bias = np.array([*n.force_bias_n, *n.torque_bias_nm])
+        self._sigma = np.array([n.force_sigma_n] * 3 + [n.torque_sigma_nm] * 3)
+        self._limit = np.array([n.saturation_force_n] * 3 + [n.saturation_torque_nm] * 3)
+        self.saturated_samples = 0
+
+    def _sample_times(self, now: int) -> list[int]:
+        if self._rate_hz <= 0.0:
+            return [] if now == self._last_t_ns else [now]
+        period = 1e9 / self._rate_hz
+        last = self._t0_ns - period if self._last_t_ns is None else self._last_t_ns
+        count = int((now - last) // period)
+        count = min(count, self._buffer.maxlen or count)
+        return [int(last + (i + 1) * period) for i in range(count)]
+
+    def _make(self, t_ns: int, clean: np.ndarray, noise: np.ndarray) -> WrenchSample:
+        value = clean + self._bias + noise
+        saturated = bool(np.any(np.abs(value) >= self._limit))
+        if saturated:
+            self.saturated_samples += 1
+            value = np.clip(value, -self._limit, self._limit)
+        self._seq += 1
+        f, t = value[:3].tolist(), value[3:].tolist()
+        return WrenchSample(
+            force_n=(f[0], f[1], f[2]),
+            torque_nm=(t[0], t[1], t[2]),
+            t_mono_ns=t_ns,
+            rdt_sequence=self._seq,
+            ft_sequence=int((t_ns - self._t0_ns) * _FT_INTERNAL_RATE_HZ // 1_000_000_000),
+            status=STATUS_SATURATED if saturated else STATUS_OK,
+        )
+
+    def _update(self) -> None:
+        now = self._clock.now_ns()
+        times = self._sample_times(now)
+        if not times:
+            return
+        force, torque = self._world.sensor_reading()  # the pose does not change between two reads
+        clean = np.concatenate([force, torque])
+        noise = self._rng.normal(0.0, 1.0, (len(times), 6)) * self._sigma
+        for i, t_ns in enumerate(times):
+            self._buffer.append(self._make(t_ns, clean, noise[i]))
+        self._latest = self._buffer[-1]
+        self._last_t_ns = times[-1]
+
+    # -- WrenchSensor -------------------------------------------------------------------------
+    def latest(self) -> WrenchSample | None:
+        if self._last_t_ns != self._clock.now_ns():
+            self._update()
+        return self._latest
+
+    def drain(self) -> list[WrenchSample]:
+        if self._last_t_ns != self._clock.now_ns():
+            self._update()
+        out = list(self._buffer)
+        self._buffer.clear()
+        return out
+
+    def health(self) -> SensorHealth:
+        now = self._clock.now_ns()
+        if self._latest is None:
+            return SensorHealth(ok=False, age_s=float("inf"), reason="no sample yet")
+        age_s = (now - self._latest.t_mono_ns) * 1e-9
+        status = self._latest.status
+        counters = {"received": self._seq, "lost": 0, "saturated": self.saturated_samples}
+        if status != STATUS_OK:
+            return SensorHealth(False, age_s, status, f"sensor status 0x{status:08x} (saturation)", counters)
+        if now - self._latest.t_mono_ns > self._stale_ns:
+            return SensorHealth(False, age_s, status, f"newest sample is {age_s * 1e3:.0f} ms old", counters)
+        return SensorHealth(True, age_s, status, "", counters)
+
+    def close(self) -> None:
+        self._buffer.clear()

@@ -1,0 +1,81 @@
+"""Host-side safety checks, evaluated every tick before a command is sent.
+
+Each check returns a reason string when it trips; the trial then stops the arm, ends as aborted
+with that reason, and the session decides whether to pause for the operator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.base import JointState, SensorHealth
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyLimits:
+    max_torque_nm: float
+    max_correction_deg: float
+    max_joint_speed_rad_s: float
+    max_overrun_streak: int
+
+
+class SafetyMonitor:
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+        self._z0: np.ndarray | None = None
+
+    def set_reference_axis(self, n: tuple[float, float]) -> None:
+        """The gripper axis at the start of the correction; the correction is measured from it."""
+        self._z0 = _axis(n)
+
+    def check_sensor(self, health: SensorHealth, torque_in_valve_nm: np.ndarray | None) -> str | None:
+        if not health.ok:
+            return f"wrench sensor: {health.reason}"
+        if torque_in_valve_nm is not None:
+            peak = float(np.max(np.abs(torque_in_valve_nm)))
+            if not math.isfinite(peak):
+                return "wrench sensor: non-finite torque"
+            if peak > self.limits.max_torque_nm:
+                return f"torque {peak:.3f} N·m exceeds max_torque_nm {self.limits.max_torque_nm:.3f}"
+        return None
+
+    def check_arm(self, state: JointState) -> str | None:
+        if state.fault:
+            return "arm reports a fault"
+        if not np.all(np.isfinite(state.q_rad)):
+            return "arm reports non-finite joint positions"
+        return None
+
+    def check_correction(self, n: tuple[float, float]) -> str | None:
+        if self._z0 is None:
+            return None
+        angle = math.degrees(math.acos(max(-1.0, min(1.0, float(_axis(n) @ self._z0)))))
+        if angle > self.limits.max_correction_deg:
+            limit = self.limits.max_correction_deg
+            return f"correction {angle:.1f}° from the start pose exceeds max_correction_deg {limit}"
+        return None
+
+    def check_command(self, qd_rad_s: np.ndarray) -> str | None:
+        peak = np.abs(qd_rad_s)
+        j = int(np.argmax(peak))
+        if not np.all(np.isfinite(qd_rad_s)):
+            return "non-finite joint speed command"
+        if peak[j] > self.limits.max_joint_speed_rad_s:
+            return (
+                f"joint {j + 1} speed {math.degrees(peak[j]):.1f}°/s exceeds max_joint_speed_rad_s "
+                f"({math.degrees(self.limits.max_joint_speed_rad_s):.1f}°/s)"
+            )
+        return None
+
+    def check_timing(self, overrun_streak: int) -> str | None:
+        if overrun_streak >= self.limits.max_overrun_streak:
+            return f"{overrun_streak} loop overruns in a row (max_overrun_streak {self.limits.max_overrun_streak})"
+        return None
+
+
+def _axis(n: tuple[float, float]) -> np.ndarray:
+    v = np.array([n[0], n[1], 1.0])
+    return v / np.linalg.norm(v)

@@ -1,0 +1,373 @@
+"""One trial: approach → descend → grasp → correct → release → retract, on any Arm and WrenchSensor.
+
+Every phase runs on the same fixed-rate loop and logs the same topics, so the dry run and the
+hardware run differ only in the drivers and the clock. The arm is stopped on every way out of
+`run_trial`: a normal end, a safety trip, an operator interrupt, or an exception.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drivers import kinematics as kin
+from drivers.base import Arm, JointState, WrenchSensor
+from drivers.clock import Clock
+from drivers.sim.valve import spin_angle
+from drivers.wrench import SensorMountFrame, sensor_to_valve
+from protocols import record
+from protocols.schema import Protocol, Trial
+from runner.control import haptic_step
+from runner.filters import LowPass
+from runner.log import TrialLog
+from runner.loop import FixedRateLoop, Tick
+from runner.safety import SafetyLimits, SafetyMonitor
+
+STOP_FILTER_CUTOFF_HZ = 2.0  # low-pass on τ_xy for the stop criterion (the torque loops are ~2ω^G/2π)
+GRIPPER_SETTLE_S = 0.5  # time the grasp and the release are given before the next phase
+MOVE_GAIN_PER_S = 4.0  # joint-space moves: q̇ = gain·(q_goal − q), capped
+MOVE_TOLERANCE_RAD = 2e-3
+SPEED_MARGIN = 0.9  # moves use this fraction of the arm's speed cap
+
+# Trial outcomes (journal and log "outcome" status).
+FINISHED, ABORTED, FAILED = "finished", "aborted", "failed"
+
+
+class TrialAbort(Exception):
+    """A safety trip or an operator interrupt: the trial ends as aborted with this reason."""
+
+
+@dataclass
+class TrialResult:
+    trial_id: str
+    status: str
+    reason: str = ""
+    ticks: int = 0
+    duration_s: float = 0.0
+    final_n: float = float("nan")
+    final_tilt_x_deg: float = float("nan")
+    final_tilt_y_deg: float = float("nan")
+    final_tau_radius_nm: float = float("nan")
+    convergence_time_s: float | None = None
+    overruns: int = 0
+    path: str = ""
+    timing: dict[str, float] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+@dataclass
+class TrialSetup:
+    protocol: Protocol
+    trial: Trial
+    arm: Arm
+    sensor: WrenchSensor
+    clock: Clock
+    log: TrialLog
+    t_valve_in_base: np.ndarray
+    mount: SensorMountFrame
+    stop_requested: Callable[[], bool] = lambda: False
+    confirm: Callable[[str], None] | None = None  # operator prompt; None answers yes (dry run)
+
+
+def valve_transform(position_m, rpy_deg) -> np.ndarray:
+    r = kin.rotation_from_rpy(*(math.radians(a) for a in rpy_deg))
+    return kin.transform(r, position_m)
+
+
+def sensor_mount(protocol: Protocol) -> SensorMountFrame:
+    s = protocol.sensor
+    r = kin.rotation_from_rpy(*(math.radians(a) for a in s.rpy_deg))
+    return SensorMountFrame(r, np.asarray(s.origin_in_valve_m, dtype=float), float(s.sign))
+
+
+def grasp_pose(protocol: Protocol, trial: Trial, t_valve_in_base: np.ndarray, *, standoff_m: float = 0.0):
+    """The tool pose in the base with the trial's initial misalignment, `standoff_m` back along z_G."""
+    from runner.control import gripper_frame
+
+    yaw = math.radians(protocol.arm.gripper_yaw_deg)
+    c, s = math.cos(yaw), math.sin(yaw)
+    r_gv = gripper_frame((trial.case.n1_0, trial.case.n2_0)) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    t_gv = kin.transform(r_gv, -standoff_m * r_gv[:, 2])
+    return t_valve_in_base @ t_gv
+
+
+def plan_joint_targets(protocol: Protocol, trial: Trial, q_seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(q_pregrasp, q_grasp) by IK; raises ValueError naming the trial when a pose is unreachable."""
+    t_v = valve_transform(trial.valve.position_m, trial.valve.rpy_deg)
+    tool = protocol.arm.tool_offset_m
+    try:
+        aligned = kin.inverse_kinematics(
+            t_v @ kin.transform(np.eye(3), [0, 0, -protocol.arm.approach_offset_m]), q_seed, tool
+        )
+        q_grasp = kin.inverse_kinematics(grasp_pose(protocol, trial, t_v), aligned, tool)
+        q_pre = kin.inverse_kinematics(
+            grasp_pose(protocol, trial, t_v, standoff_m=protocol.arm.approach_offset_m), q_grasp, tool
+        )
+    except ValueError as exc:
+        raise ValueError(f"trial {trial.trial_id} (valve {trial.valve.name}): {exc}") from None
+    return q_pre, q_grasp
+
+
+class _TrialRun:
+    def __init__(self, setup: TrialSetup) -> None:
+        self.s = setup
+        p = setup.protocol
+        self.protocol = p
+        self.loop = FixedRateLoop(setup.clock, p.controller.rate_hz)
+        self.dt = self.loop.period_s
+        self.mode = p.arm.command_mode
+        self.cap = min(p.arm.max_joint_speed_rad_s, p.safety.max_joint_speed_rad_s)
+        self.safety = SafetyMonitor(
+            SafetyLimits(
+                max_torque_nm=p.safety.max_torque_nm,
+                max_correction_deg=p.safety.max_correction_deg,
+                max_joint_speed_rad_s=p.safety.max_joint_speed_rad_s,
+                max_overrun_streak=p.safety.max_overrun_streak,
+            )
+        )
+        self.wall_t0_ns = time.time_ns()
+        self.clock_t0_ns = setup.clock.now_ns()
+        self.phase = ""
+        self.q_cmd: np.ndarray | None = None
+        self.result = TrialResult(setup.trial.trial_id, FAILED)
+        self.state: JointState | None = None
+        self.torque_v: np.ndarray | None = None
+
+    # -- logging ------------------------------------------------------------------------------
+    def _log_time(self, t_clock_ns: int) -> int:
+        return self.wall_t0_ns + (t_clock_ns - self.clock_t0_ns)
+
+    def _t_s(self, t_clock_ns: int) -> float:
+        return (t_clock_ns - self.clock_t0_ns) * 1e-9
+
+    def event(self, kind: str, text: str) -> None:
+        now = self.s.clock.now_ns()
+        self.s.log.event(self._log_time(now), self._t_s(now), kind, self.phase, text)
+
+    def set_phase(self, phase: str) -> None:
+        self.phase = phase
+        self.event(record.EVENT_PHASE, phase)
+
+    # -- one tick's I/O -----------------------------------------------------------------------
+    def sense(self, tick: Tick) -> None:
+        s, log = self.s, self.s.log
+        self.state = state = s.arm.read_state()
+        log.write(record.JOINT_STATE, self._log_time(tick.t_ns), {
+            "t_s": self._t_s(state.t_mono_ns), "q_rad": state.q_rad, "qd_rad_s": state.qd_rad_s,
+        })  # fmt: skip
+        for w in s.sensor.drain():
+            f, t = w.force_n, w.torque_nm
+            log.write(record.FT_WRENCH, self._log_time(w.t_mono_ns), {
+                "t_s": self._t_s(w.t_mono_ns), "fx_n": f[0], "fy_n": f[1], "fz_n": f[2],
+                "tx_nm": t[0], "ty_nm": t[1], "tz_nm": t[2],
+                "rdt_sequence": w.rdt_sequence, "ft_sequence": w.ft_sequence, "status": w.status,
+            })  # fmt: skip
+        latest = s.sensor.latest()
+        self.torque_v = None
+        if latest is not None:
+            _, self.torque_v = sensor_to_valve(np.array(latest.force_n), np.array(latest.torque_nm), s.mount)
+        reason = (
+            self.safety.check_arm(state)
+            or self.safety.check_sensor(s.sensor.health(), self.torque_v)
+            or self.safety.check_timing(self.loop.overrun_streak)
+        )
+        if reason:
+            raise TrialAbort(reason)
+        if s.stop_requested():
+            raise TrialAbort("interrupted by the operator")
+
+    def command(self, tick: Tick, qd: np.ndarray) -> None:
+        reason = self.safety.check_command(qd)
+        if reason:
+            raise TrialAbort(reason)
+        assert self.state is not None
+        if self.q_cmd is None:  # the first command of the trial starts from the measured joints
+            self.q_cmd = self.state.q_rad.copy()
+        self.q_cmd = self.q_cmd + qd * self.dt
+        if self.mode == "velocity":
+            self.s.arm.send_joint_velocities(qd)
+        else:
+            self.s.arm.send_joint_positions(self.q_cmd)
+        self.s.log.write(record.JOINT_COMMAND, self._log_time(tick.t_ns), {
+            "t_s": tick.t_s, "mode": self.mode, "qd_rad_s": qd, "q_rad": self.q_cmd,
+        })  # fmt: skip
+
+    def close_tick(self, tick: Tick) -> None:
+        timing = self.loop.done(tick)
+        self.s.log.write(record.LOOP_TIMING, self._log_time(tick.t_ns), {
+            "t_s": timing.t_s, "tick": timing.index, "period_s": timing.period_s,
+            "compute_s": timing.compute_s, "lateness_s": timing.lateness_s, "overrun": timing.overrun,
+        })  # fmt: skip
+
+    # -- phases -------------------------------------------------------------------------------
+    def move(self, phase: str, q_goal: np.ndarray) -> None:
+        self.set_phase(phase)
+        distance = float(np.max(np.abs(q_goal - self.s.arm.read_state().q_rad)))
+        timeout_s = 3.0 * distance / (self.cap * SPEED_MARGIN) + 3.0
+        start = None
+        while True:
+            tick = self.loop.wait()
+            start = tick.t_s if start is None else start
+            self.sense(tick)
+            err = q_goal - self.state.q_rad
+            if float(np.max(np.abs(err))) < MOVE_TOLERANCE_RAD:
+                self.command(tick, np.zeros(7))
+                self.close_tick(tick)
+                return
+            if tick.t_s - start > timeout_s:
+                raise TrialAbort(f"{phase}: the arm did not reach its target in {timeout_s:.1f} s")
+            limit = self.cap * SPEED_MARGIN
+            self.command(tick, np.clip(MOVE_GAIN_PER_S * err, -limit, limit))
+            self.close_tick(tick)
+
+    def hold(self, phase: str, seconds: float, action: Callable[[], None]) -> None:
+        self.set_phase(phase)
+        action()
+        end = None
+        while True:
+            tick = self.loop.wait()
+            end = tick.t_s + seconds if end is None else end
+            self.sense(tick)
+            self.command(tick, np.zeros(7))
+            self.close_tick(tick)
+            if tick.t_s >= end:
+                return
+
+    def correct(self) -> None:
+        p, s, r = self.protocol, self.s, self.result
+        ctrl, stop = p.controller, p.controller.stop
+        self.set_phase("correct")
+        lowpass = LowPass(STOP_FILTER_CUTOFF_HZ, ctrl.rate_hz)
+        t_valve = s.t_valve_in_base
+        tool = p.arm.tool_offset_m
+        below_since: float | None = None
+        t_start: float | None = None
+        theta_unwrapped: float | None = None
+        while True:
+            tick = self.loop.wait()
+            t_start = tick.t_s if t_start is None else t_start
+            t_c = tick.t_s - t_start
+            self.sense(tick)
+            if self.torque_v is None:
+                raise TrialAbort("no wrench sample to correct with")
+            step = haptic_step(self.state.q_rad, self.torque_v, t_valve, beta=ctrl.beta,
+                               spin_rate=ctrl.spin_rate_rad_s, tool_offset_m=tool)  # fmt: skip
+            n1, n2 = step.n
+            if t_c == 0.0:
+                self.safety.set_reference_axis(step.n)
+            reason = self.safety.check_correction(step.n)
+            if reason:
+                raise TrialAbort(reason)
+            self.command(tick, step.qd_rad_s)
+            tx, ty = float(step.tau_in_valve_nm[0]), float(step.tau_in_valve_nm[1])
+            fx, fy = lowpass([tx, ty])
+            radius = math.hypot(fx, fy)
+            _, _, theta = spin_angle(step.t_gripper_in_valve[:3, :3])
+            if theta_unwrapped is None:
+                theta_unwrapped = theta
+            else:
+                theta_unwrapped += math.remainder(theta - theta_unwrapped, 2.0 * math.pi)
+            tilt_x, tilt_y = kin.tilt_from_n(n1, n2)
+            om = step.omega_base_rad_s
+            s.log.write(record.CONTROLLER_STATE, self._log_time(tick.t_ns), {
+                "t_s": tick.t_s, "theta_rad": theta_unwrapped, "n1": n1, "n2": n2,
+                "tilt_x_deg": math.degrees(tilt_x), "tilt_y_deg": math.degrees(tilt_y),
+                "tau_x_nm": tx, "tau_y_nm": ty, "V": step.v, "V_dot": step.v_dot, "beta": ctrl.beta,
+                "omega_base_rad_s": [float(om[0]), float(om[1]), float(om[2])],
+                "tau_radius_filtered_nm": radius,
+            })  # fmt: skip
+            self.close_tick(tick)
+            r.final_n = math.hypot(n1, n2)
+            r.final_tilt_x_deg, r.final_tilt_y_deg = math.degrees(tilt_x), math.degrees(tilt_y)
+            r.final_tau_radius_nm = radius
+            if stop.torque_radius_nm > 0.0:
+                below = radius < stop.torque_radius_nm
+                below_since = (t_c if below_since is None else below_since) if below else None
+                r.convergence_time_s = below_since
+                if below_since is not None and t_c - below_since >= stop.hold_s and t_c >= stop.min_duration_s:
+                    self.event(record.EVENT_MESSAGE, f"stop criterion met: ‖τ_xy‖ < {stop.torque_radius_nm} N·m")
+                    return
+            if t_c + self.dt > ctrl.duration_s + 1e-9:
+                return
+
+    def retract_target(self) -> np.ndarray:
+        q = self.s.arm.read_state().q_rad
+        tool = kin.forward_kinematics(q, self.protocol.arm.tool_offset_m)
+        back = tool @ kin.transform(np.eye(3), [0.0, 0.0, -self.protocol.arm.approach_offset_m])
+        return kin.inverse_kinematics(back, q, self.protocol.arm.tool_offset_m)
+
+    def run(self) -> TrialResult:
+        s, r = self.s, self.result
+        q_pre, q_grasp = plan_joint_targets(self.protocol, s.trial, s.arm.read_state().q_rad)
+        self.move("approach", q_pre)
+        self.move("descend", q_grasp)
+        self.hold("grasp", GRIPPER_SETTLE_S, lambda: s.arm.set_gripper(1.0))
+        if s.confirm is not None:
+            self.event(record.EVENT_PROMPT, "confirm the grasp")
+            s.confirm("Confirm the gripper holds the valve")
+            self.event(record.EVENT_PROMPT, "grasp confirmed")
+        self.correct()
+        self.hold("release", GRIPPER_SETTLE_S, lambda: s.arm.set_gripper(0.0))
+        self.move("retract", self.retract_target())
+        r.status = FINISHED
+        return r
+
+
+def run_trial(setup: TrialSetup) -> TrialResult:
+    """Run one trial to its end and close its log; the arm is stopped on every exit path."""
+    run = _TrialRun(setup)
+    r = run.result
+    wall0 = time.perf_counter()
+    try:
+        run.run()
+    except TrialAbort as exc:
+        r.status, r.reason = ABORTED, str(exc)
+    except BaseException as exc:  # KeyboardInterrupt included: stop, record, re-raise
+        r.status, r.reason = FAILED, f"{type(exc).__name__}: {exc}"
+        _safe_stop(setup.arm)
+        _close_log(run, r)
+        raise
+    finally:
+        _safe_stop(setup.arm)
+    if r.status != FINISHED:
+        run.event(record.EVENT_SAFETY if r.status == ABORTED else record.EVENT_MESSAGE, r.reason)
+    _close_log(run, r)
+    r.wall_s = time.perf_counter() - wall0
+    return r
+
+
+def _safe_stop(arm: Arm) -> None:
+    # The stop must not mask the original error; the driver logs its own failure.
+    with contextlib.suppress(Exception):
+        arm.stop()
+
+
+def _close_log(run: _TrialRun, r: TrialResult) -> None:
+    if run.s.log is None or getattr(run, "_log_closed", False):
+        return
+    run._log_closed = True
+    r.ticks = run.loop.stats.ticks
+    r.duration_s = run._t_s(run.s.clock.now_ns())
+    r.overruns = run.loop.stats.overruns
+    r.timing = run.loop.stats.summary(run.loop.period_s)
+    outcome: dict[str, Any] = {
+        "status": r.status,
+        "reason": r.reason,
+        "ticks": r.ticks,
+        "duration_s": f"{r.duration_s:.6f}",
+        "overruns": r.overruns,
+        "final_n": r.final_n,
+        "final_tau_radius_nm": r.final_tau_radius_nm,
+        "convergence_time_s": "" if r.convergence_time_s is None else r.convergence_time_s,
+        **{f"timing_{k}": v for k, v in r.timing.items()},
+    }
+    if r.status == FAILED:
+        r.path = str(run.s.log.abort(r.reason))
+    else:
+        r.path = str(run.s.log.finish(outcome))
