@@ -26,9 +26,10 @@ def version() -> None:
     typer.echo(__version__)
 
 
-from runner import cli_run  # noqa: E402
+from runner import cli_netft, cli_run  # noqa: E402
 
 cli_run.register(app)
+cli_netft.register(app)
 
 
 def main() -> None:
