@@ -23,6 +23,8 @@ from drivers.clock import Clock
 
 _ZERO7 = np.zeros(7)
 _ZERO7.flags.writeable = False
+_ZERO6 = np.zeros(6)
+_ZERO6.flags.writeable = False
 
 
 class JointLimitError(ValueError):
@@ -57,11 +59,13 @@ class SimArm:
         self._t_ns = clock.now_ns()
         self._qd_actual = np.zeros(7)
         self.gripper_closed_fraction = 0.0
-        self.external_wrench_in_base = np.zeros(6)  # [F; τ] on the tool point, set by the world
+        self._wrench = _ZERO6  # [F; τ] on the tool point (base frame), set by the world
+        self._wrench_version = 0
         self.stopped = False
         self.commands_sent = 0
-        self._deflection_key: tuple[int, int] | None = None
+        self._true_key: tuple[int, int] | None = None
         self._deflection_value = _ZERO7
+        self._true_pose = np.eye(4)
 
     # -- integration --------------------------------------------------------------------------
     def _advance(self) -> None:
@@ -79,14 +83,35 @@ class SimArm:
         self._q_target = self._q_target + step
 
     def _deflection(self) -> np.ndarray:
-        if self._stiffness == 0.0 or not self.external_wrench_in_base.any():
-            return _ZERO7
-        key = (self._t_ns, id(self.external_wrench_in_base))  # once per tick and contact update
-        if key != self._deflection_key:
-            jac = kin.geometric_jacobian(self._q_target + self._offsets, self.tool_offset_m)
-            self._deflection_value = jac.T @ self.external_wrench_in_base / self._stiffness
-            self._deflection_key = key
+        self._update_true_kinematics()
         return self._deflection_value
+
+    def _update_true_kinematics(self) -> None:
+        """The true tool pose and the joint deflection, once per clock tick and contact update.
+
+        One pass over the chain serves both: the Jacobian for Jᵀw/K and the pose, taken at the
+        deflection of the previous update (a one-tick lag, like the contact wrench itself).
+        """
+        key = (self._t_ns, self._wrench_version)
+        if key == self._true_key:
+            return
+        q_true = self._q_target + self._offsets + self._deflection_value
+        if self._stiffness == 0.0:
+            self._true_pose = kin.forward_kinematics(q_true, self.tool_offset_m)
+        else:
+            self._true_pose, jac = kin.kinematics(q_true, self.tool_offset_m)
+            w = self._wrench
+            self._deflection_value = jac.T @ w / self._stiffness if w.any() else _ZERO7
+        self._true_key = key
+
+    @property
+    def external_wrench_in_base(self) -> np.ndarray:
+        return self._wrench
+
+    @external_wrench_in_base.setter
+    def external_wrench_in_base(self, wrench: np.ndarray) -> None:
+        self._wrench = wrench
+        self._wrench_version += 1
 
     # -- Arm ----------------------------------------------------------------------------------
     def read_state(self) -> JointState:
@@ -146,9 +171,5 @@ class SimArm:
     def true_tool_pose(self) -> np.ndarray:
         """Base → tool transform of the real arm (true joint angles, deflection included)."""
         self._advance()
-        q_true = self._q_target + self._deflection() + self._offsets
-        return kin.forward_kinematics(q_true, self.tool_offset_m)
-
-    def true_tool_pose_and_jacobian(self) -> tuple[np.ndarray, np.ndarray]:
-        self._advance()
-        return kin.kinematics(self._q_target + self._deflection() + self._offsets, self.tool_offset_m)
+        self._update_true_kinematics()
+        return self._true_pose

@@ -31,7 +31,7 @@ class ContactParams:
     k_n_per_m: float
     r_g_m: float
     r_v_m: float
-    capture_radius_m: float = 0.01  # the grasp holds the valve only if the tool point is this close
+    capture_radius_m: float = 0.03  # the fingers close on the valve only if the tool point is this close
 
 
 class ValveWorld:
@@ -45,16 +45,22 @@ class ValveWorld:
         self.contact = contact
         self.mount = mount
         self.in_contact = False
+        self._grasp_point: np.ndarray | None = None  # where the closing fingers centred the valve, in {V}
 
     def wrench_on_valve(self) -> tuple[np.ndarray, np.ndarray]:
         """(F, τ) the gripper applies to the valve, in {V}, τ about the valve origin."""
         if self.arm.gripper_closed_fraction < 0.5:
+            self._grasp_point = None
             self._set_contact(False)
             return np.zeros(3), np.zeros(3)
         t_gv = kin.gripper_in_valve(self.arm.true_tool_pose(), self.t_valve_in_base)
-        p_g = t_gv[:3, 3]
-        if float(np.linalg.norm(p_g)) > self.contact.capture_radius_m or t_gv[2, 2] <= 0.0:
-            self._set_contact(False)
+        if self._grasp_point is None:
+            # Closing fingers centre the valve between them: the valve's mount takes up a small
+            # position error (as from a kinematic calibration error), so the grasp point is the origin.
+            self._grasp_point = t_gv[:3, 3].copy()
+        p_g = t_gv[:3, 3] - self._grasp_point
+        if float(np.linalg.norm(self._grasp_point)) > self.contact.capture_radius_m or t_gv[2, 2] <= 0.0:
+            self._set_contact(False)  # the fingers missed the valve
             return np.zeros(3), np.zeros(3)
         n1, n2, theta = spin_angle(t_gv[:3, :3])
         c = self.contact
