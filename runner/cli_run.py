@@ -8,15 +8,13 @@ import time
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from protocols.schema import ProtocolError, load_protocol
 from runner.session import SessionError, create_session, run_sim_session
 from runner.trial import FINISHED, TrialResult
-
-console = Console()
+from runner.ui import console, error
 
 
 def _default_jobs() -> int:
@@ -37,11 +35,11 @@ def run(
     try:
         protocol = load_protocol(protocol_path, overrides)
     except ProtocolError as exc:
-        console.print(f"[red]error:[/] {exc}")
+        error(str(exc))
         raise typer.Exit(2) from None
     if not sim:
-        console.print(
-            "[red]error:[/] the hardware run needs the Kortex and Net F/T drivers wired into the session, "
+        error(
+            "the hardware run needs the Kortex and Net F/T drivers wired into the session, "
             "which is not available yet; use --sim for the dry run."
         )
         raise typer.Exit(2)
@@ -51,7 +49,7 @@ def run(
     try:
         journal = create_session(out, protocol, driver="sim")
     except (SessionError, OSError) as exc:
-        console.print(f"[red]error:[/] {exc}")
+        error(str(exc))
         raise typer.Exit(2) from None
     jobs = jobs or _default_jobs()
     sim_total = len(trials) * protocol.controller.duration_s

@@ -101,6 +101,7 @@ def run_sim_trial(protocol: Protocol, trial: Trial, out_dir: str, realtime: bool
     """One trial on the simulated drivers (a process-pool worker in the dry run)."""
     clock = MonotonicClock() if realtime else SimClock()
     devices = build_sim(protocol, trial, clock)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
     path = Path(out_dir) / f"{trial.trial_id}.mcap"
     with TrialLog(
         path,
