@@ -17,6 +17,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.linalg.lapack import dgesdd as _gesdd
 
 N_JOINTS = 7
 ROBOTIQ_2F85_OFFSET_M = 0.120
@@ -137,7 +138,9 @@ def kinematics(q: Sequence[float], tool_offset_m: float = 0.0) -> tuple[np.ndarr
 
 def dls_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """x with a·x ≈ b: the exact solve when a is well conditioned, damped near a singularity."""
-    u, sv, vt = np.linalg.svd(a)
+    u, sv, vt, info = _gesdd(a)  # LAPACK directly: numpy's wrapper costs twice the decomposition
+    if info != 0:
+        raise np.linalg.LinAlgError(f"SVD did not converge (LAPACK info {info})")
     smin = sv[-1]
     lam2 = 0.0 if smin >= _DLS_SIGMA_MIN else (1.0 - (smin / _DLS_SIGMA_MIN) ** 2) * _DLS_LAMBDA_MAX**2
     return vt.T @ ((sv / (sv * sv + lam2)) * (u.T @ b))

@@ -12,6 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from drivers import kinematics as kin
+
 _E_Z = np.array([0.0, 0.0, 1.0])
 _X_V = np.array([1.0, 0.0, 0.0])
 
@@ -228,14 +230,13 @@ def haptic_step(
     n comes from FK (eq. 29, the paper's hardware route), so kinematic error reaches the law as
     it does on the robot; τ is projected by eq. 30 before it enters eq. 14.
     """
-    from drivers import kinematics as kin
-
     tool, jac = kin.kinematics(q_rad, tool_offset_m)
     t_gv = kin.gripper_in_valve(tool, t_valve_in_base)  # eq. 29
     n = kin.misalignment_from_rotation(t_gv[:3, :3])
-    tau = project_torque(torque_in_valve_nm)  # eq. 30
+    t = _tau(torque_in_valve_nm)
+    tau = np.array([t[0], t[1], 0.0])  # eq. 30
     omega_v = angular_velocity_in_valve(n, tau, beta)  # eqs. 14–18
-    omega_r = angular_velocity_in_base(omega_v, t_valve_in_base[:3, :3])  # eq. 19
+    omega_r = t_valve_in_base[:3, :3] @ omega_v  # eq. 19
     qd = kin.joint_velocities(q_rad, omega_r, spin_rate, tool_offset_m, jacobian=jac)  # eq. 20
     n_dot = misalignment_rate(n, tau, beta)
     return HapticStep(n, tau, omega_r, qd, lyapunov(n), lyapunov_rate(n, n_dot), t_gv)

@@ -35,7 +35,7 @@ class SafetyMonitor:
         if not health.ok:
             return f"wrench sensor: {health.reason}"
         if torque_in_valve_nm is not None:
-            peak = float(np.max(np.abs(torque_in_valve_nm)))
+            peak = max(map(abs, torque_in_valve_nm.tolist()))
             if not math.isfinite(peak):
                 return "wrench sensor: non-finite torque"
             if peak > self.limits.max_torque_nm:
@@ -45,7 +45,7 @@ class SafetyMonitor:
     def check_arm(self, state: JointState) -> str | None:
         if state.fault:
             return "arm reports a fault"
-        if not np.all(np.isfinite(state.q_rad)):
+        if not math.isfinite(float(state.q_rad.sum())):
             return "arm reports non-finite joint positions"
         return None
 
@@ -59,13 +59,14 @@ class SafetyMonitor:
         return None
 
     def check_command(self, qd_rad_s: np.ndarray) -> str | None:
-        peak = np.abs(qd_rad_s)
-        j = int(np.argmax(peak))
-        if not np.all(np.isfinite(qd_rad_s)):
+        speeds = [abs(v) for v in qd_rad_s.tolist()]
+        peak = max(speeds)
+        if not math.isfinite(peak):
             return "non-finite joint speed command"
-        if peak[j] > self.limits.max_joint_speed_rad_s:
+        if peak > self.limits.max_joint_speed_rad_s:
+            j = speeds.index(peak)
             return (
-                f"joint {j + 1} speed {math.degrees(peak[j]):.1f}°/s exceeds max_joint_speed_rad_s "
+                f"joint {j + 1} speed {math.degrees(peak):.1f}°/s exceeds max_joint_speed_rad_s "
                 f"({math.degrees(self.limits.max_joint_speed_rad_s):.1f}°/s)"
             )
         return None

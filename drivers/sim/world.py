@@ -129,9 +129,9 @@ class SimWrenchSensor:
         self._seq = 0
         self._t0_ns = clock.now_ns()
         n = self._noise
-        self._bias = np.array([*n.force_bias_n, *n.torque_bias_nm])
+        self._bias = [*map(float, n.force_bias_n), *map(float, n.torque_bias_nm)]
         self._sigma = np.array([n.force_sigma_n] * 3 + [n.torque_sigma_nm] * 3)
-        self._limit = np.array([n.saturation_force_n] * 3 + [n.saturation_torque_nm] * 3)
+        self._limit = [float(n.saturation_force_n)] * 3 + [float(n.saturation_torque_nm)] * 3
         self.saturated_samples = 0
 
     def _sample_times(self, now: int) -> list[int]:
@@ -143,20 +143,23 @@ class SimWrenchSensor:
         count = min(count, self._buffer.maxlen or count)
         return [int(last + (i + 1) * period) for i in range(count)]
 
-    def _make(self, t_ns: int, clean: np.ndarray, noise: np.ndarray) -> WrenchSample:
-        value = clean + self._bias + noise
-        saturated = bool(np.any(np.abs(value) >= self._limit))
+    def _make(self, t_ns: int, clean: list[float], noise: list[float]) -> WrenchSample:
+        # Scalars: six values per sample do not pay for numpy's per-call overhead.
+        value = [c + b + e for c, b, e in zip(clean, self._bias, noise, strict=True)]
+        saturated = False
+        for i, lim in enumerate(self._limit):
+            if value[i] >= lim or value[i] <= -lim:
+                saturated = True
+                value[i] = lim if value[i] > 0 else -lim
         if saturated:
             self.saturated_samples += 1
-            value = np.clip(value, -self._limit, self._limit)
         self._seq += 1
-        f, t = value[:3].tolist(), value[3:].tolist()
         return WrenchSample(
-            force_n=(f[0], f[1], f[2]),
-            torque_nm=(t[0], t[1], t[2]),
+            force_n=(value[0], value[1], value[2]),
+            torque_nm=(value[3], value[4], value[5]),
             t_mono_ns=t_ns,
             rdt_sequence=self._seq,
-            ft_sequence=int((t_ns - self._t0_ns) * _FT_INTERNAL_RATE_HZ // 1_000_000_000),
+            ft_sequence=(t_ns - self._t0_ns) * _FT_INTERNAL_RATE_HZ // 1_000_000_000,
             status=STATUS_SATURATED if saturated else STATUS_OK,
         )
 
@@ -166,10 +169,10 @@ class SimWrenchSensor:
         if not times:
             return
         force, torque = self._world.sensor_reading()  # the pose does not change between two reads
-        clean = np.concatenate([force, torque])
-        noise = self._rng.normal(0.0, 1.0, (len(times), 6)) * self._sigma
-        for i, t_ns in enumerate(times):
-            self._buffer.append(self._make(t_ns, clean, noise[i]))
+        clean = [*force.tolist(), *torque.tolist()]
+        noise = (self._rng.normal(0.0, 1.0, (len(times), 6)) * self._sigma).tolist()
+        for t_ns, e in zip(times, noise, strict=True):
+            self._buffer.append(self._make(t_ns, clean, e))
         self._latest = self._buffer[-1]
         self._last_t_ns = times[-1]
 
