@@ -1,1 +1,95 @@
-"""valve."""
+"""valve analysis: trial logs (MCAP) → pandas → per-trial and per-case statistics, tables, figures.
+
+Reads logs, never devices; depends on protocols.record (the record format) only.
+"""
+
+from .figures import (
+    plot_distributions,
+    plot_lyapunov,
+    plot_n_plane,
+    plot_tilt,
+    plot_torque_plane,
+    trial_figures,
+)
+from .load import ANALYSIS_TOPICS, LoadedLog, LogError, Skipped, find_logs, load_log, load_logs
+from .metrics import (
+    DEFAULT_SETTLED_FRACTION,
+    DEFAULT_THRESHOLD_NM,
+    STATS,
+    VARIABLES,
+    TrialResult,
+    analyze_trial,
+    convergence_time,
+    correction_phase,
+    distribution,
+    last_revolution,
+    resolve_threshold,
+    settled_window,
+    vdot_factor,
+    vdot_zero_crossings,
+)
+from .report import Analysis, Report, analyze_paths, window_text, write_report
+from .signal import DEFAULT_FILTER_HZ, lowpass
+from .summary import (
+    CASE_KEYS,
+    Summary,
+    case_rows,
+    cases_table,
+    format_range,
+    included,
+    markdown_table,
+    summarize,
+    summary_markdown,
+    summary_trials,
+    table_one_rows,
+    trials_table,
+)
+
+__all__ = [
+    "ANALYSIS_TOPICS",
+    "CASE_KEYS",
+    "DEFAULT_FILTER_HZ",
+    "DEFAULT_SETTLED_FRACTION",
+    "DEFAULT_THRESHOLD_NM",
+    "STATS",
+    "VARIABLES",
+    "Analysis",
+    "LoadedLog",
+    "LogError",
+    "Report",
+    "Skipped",
+    "Summary",
+    "TrialResult",
+    "analyze_paths",
+    "analyze_trial",
+    "case_rows",
+    "cases_table",
+    "convergence_time",
+    "correction_phase",
+    "distribution",
+    "find_logs",
+    "format_range",
+    "included",
+    "last_revolution",
+    "load_log",
+    "load_logs",
+    "lowpass",
+    "markdown_table",
+    "plot_distributions",
+    "plot_lyapunov",
+    "plot_n_plane",
+    "plot_tilt",
+    "plot_torque_plane",
+    "resolve_threshold",
+    "settled_window",
+    "summarize",
+    "summary_markdown",
+    "summary_trials",
+    "table_one_rows",
+    "trial_figures",
+    "trials_table",
+    "vdot_factor",
+    "vdot_zero_crossings",
+    "window_text",
+    "write_report",
+]

@@ -1,0 +1,192 @@
+"""From log paths to a report directory: trials.csv, cases.csv, summary.md, summary.json, PNGs."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import orjson
+import pandas as pd
+
+from .figures import DEFAULT_FILTER_HZ, plot_distributions, trial_figures
+from .load import LogError, Skipped, find_logs, load_log
+from .metrics import DEFAULT_SETTLED_FRACTION, TrialResult, analyze_trial
+from .summary import Summary, cases_table, included, summarize, summary_markdown, trials_table
+
+__all__ = ["Analysis", "Report", "analyze_paths", "window_text", "write_report"]
+
+
+@dataclass
+class Analysis:
+    """What analysing a set of paths gave: one result per readable log, and what was skipped."""
+
+    results: list[TrialResult]
+    skipped: list[Skipped]
+    messages: int = 0  # messages in the files read (every topic)
+    figures: list[tuple[str, list[Path]]] = field(default_factory=list)  # (trial id, its figures)
+    settled_fraction: float = DEFAULT_SETTLED_FRACTION
+    window: str = "settled"
+
+
+@dataclass
+class Report:
+    """The files a report wrote, and its summary."""
+
+    trials_csv: Path
+    cases_csv: Path
+    summary_md: Path
+    summary_json: Path
+    figures: list[Path]
+    summary: Summary
+    trials: pd.DataFrame
+    cases: pd.DataFrame
+
+
+def window_text(window: str, settled_fraction: float) -> str:
+    """A short description of the statistics window, for the summary sentence."""
+    if window == "whole":
+        return "window: the whole trial"
+    if math.isclose(settled_fraction, 1 / 3):
+        frac = "third"
+    elif math.isclose(settled_fraction, 1 / 2):
+        frac = "half"
+    else:
+        frac = f"{settled_fraction:.0%}"
+    return f"settled window: the last {frac} of the correction phase"
+
+
+def analyze_paths(
+    paths: Iterable[str | Path],
+    *,
+    threshold_nm: float | None = None,
+    window: str = "settled",
+    settled_fraction: float = DEFAULT_SETTLED_FRACTION,
+    min_hold_s: float = 0.0,
+    figures_dir: Path | None = None,
+    filter_hz: float | None = DEFAULT_FILTER_HZ,
+    progress: Callable[[int, int, Path], None] | None = None,
+) -> Analysis:
+    """Load and analyse every log under ``paths`` (each file read once, then let go).
+
+    Files that fail (not MCAP, no "trial" metadata, undecodable) are skipped with their reason.
+    ``figures_dir``: write each trial's figures there as it is analysed. ``progress(done, total,
+    file)`` is called after each file.
+    """
+    files, skipped = find_logs(paths)
+    analysis = Analysis([], list(skipped), settled_fraction=settled_fraction, window=window)
+    stems: set[str] = set()
+    for i, f in enumerate(files, start=1):
+        try:
+            log = load_log(f)
+            result = analyze_trial(
+                log,
+                threshold_nm=threshold_nm,
+                window=window,
+                settled_fraction=settled_fraction,
+                min_hold_s=min_hold_s,
+                filter_hz=filter_hz,
+            )
+        except LogError as e:
+            analysis.skipped.append(Skipped(e.path, e.reason))
+        except (ValueError, TypeError, KeyError) as e:  # data the record format does not allow
+            analysis.skipped.append(Skipped(f, f"cannot analyse: {type(e).__name__}: {e}"))
+        else:
+            analysis.messages += log.n_messages
+            analysis.results.append(result)
+            if figures_dir is not None:
+                stem = result.trial_id
+                k = 1
+                while stem in stems:  # the same trial id twice (e.g. a crashed .part beside its re-run)
+                    k += 1
+                    stem = f"{result.trial_id}-{k}"
+                stems.add(stem)
+                paths = trial_figures(
+                    result, figures_dir, stem=stem, filter_hz=filter_hz, settled_fraction=settled_fraction
+                )
+                analysis.figures.append((stem, paths))
+        if progress is not None:
+            progress(i, len(files), f)
+    return analysis
+
+
+def _json_safe(v: object) -> object:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_safe(x) for x in v]
+    return v
+
+
+def write_report(
+    out_dir: str | Path,
+    analysis: Analysis,
+    *,
+    include_truncated: bool = False,
+    figures: bool = True,
+) -> Report:
+    """Write the tables, the summary and the distributions figure into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results = analysis.results
+    trials = trials_table(results)
+    cases = cases_table(results, include_truncated=include_truncated)
+    wtext = window_text(analysis.window, analysis.settled_fraction)
+    summary = summarize(results, cases, include_truncated=include_truncated, window_text=wtext)
+
+    fig_lines: list[tuple[str, list[Path]]] = []
+    kept = included(results, include_truncated=include_truncated)
+    if figures and any(len(r.window) for r in kept):
+        fig_lines.append(
+            (
+                "distributions per θy0 across valve positions",
+                [plot_distributions(kept, out / "distributions.png")],
+            )
+        )
+    fig_lines += [(stem, paths) for stem, paths in analysis.figures if paths]
+
+    trials_csv = out / "trials.csv"
+    cases_csv = out / "cases.csv"
+    trials.to_csv(trials_csv, index=False)
+    cases.to_csv(cases_csv, index=False)
+
+    thresholds = sorted({(float(r.row["threshold_nm"]), str(r.row["threshold_source"])) for r in results})
+    definitions = [
+        wtext[0].upper() + wtext[1:] + ".",
+        "End values: medians over the last revolution of the spin.",
+        "Convergence: the first time after which the instantaneous ‖τ_xy‖ stays below the threshold "
+        "(" + ", ".join(f"{t:.3g} N·m from {s}" for t, s in thresholds) + ").",
+    ]
+
+    def rel(p: Path) -> str:
+        return p.relative_to(out).as_posix() if p.is_relative_to(out) else str(p)
+
+    md = summary_markdown(
+        trials,
+        cases,
+        summary,
+        skipped=[(str(s.path), s.reason) for s in analysis.skipped],
+        definitions=definitions,
+        figures=[(label, [rel(p) for p in paths]) for label, paths in fig_lines],
+    )
+    summary_md = out / "summary.md"
+    summary_md.write_text(md, encoding="utf-8")
+    summary_json = out / "summary.json"
+    payload = {
+        "sentence": summary.sentence,
+        "ranges_of_case_medians": {k: list(v) for k, v in summary.ranges.items()},
+        "mean": summary.mean,
+        "n_trials": summary.n_trials,
+        "n_cases": summary.n_cases,
+        "n_converged": summary.n_converged,
+        "not_converged": summary.not_converged,
+        "excluded_truncated": summary.excluded,
+        "skipped": [{"path": str(s.path), "reason": s.reason} for s in analysis.skipped],
+        "window": wtext,
+    }
+    summary_json.write_bytes(orjson.dumps(_json_safe(payload), option=orjson.OPT_INDENT_2))
+    all_figs = [p for _, paths in fig_lines for p in paths]
+    return Report(trials_csv, cases_csv, summary_md, summary_json, all_figs, summary, trials, cases)
