@@ -26,10 +26,12 @@ def version() -> None:
     typer.echo(__version__)
 
 
-from runner import cli_netft, cli_run  # noqa: E402
+from runner import cli_analysis, cli_kortex, cli_netft, cli_run  # noqa: E402
 
 cli_run.register(app)
+cli_analysis.register(app)
 cli_netft.register(app)
+cli_kortex.register(app)
 
 
 def main() -> None:
