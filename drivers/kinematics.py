@@ -44,7 +44,7 @@ def _as_q(q: Sequence[float]) -> np.ndarray:
     q = np.asarray(q, dtype=float)
     if q.shape != (N_JOINTS,):
         raise ValueError(f"q must have shape (7,), got {q.shape}")
-    if not np.all(np.isfinite(q)):
+    if not math.isfinite(float(q.sum())):  # NaN or ±inf anywhere makes the sum non-finite
         raise ValueError(f"q must be finite, got {q}")
     return q
 
@@ -59,16 +59,22 @@ def wrap_limited_joints(q: np.ndarray) -> np.ndarray:
     return out
 
 
+_LIMITED_JOINTS = [(j, float(JOINT_LIMITS_RAD[j, 1])) for j in range(N_JOINTS) if math.isfinite(JOINT_LIMITS_RAD[j, 1])]
+
+
 def check_joint_limits(q_rad: np.ndarray, *, margin_rad: float = 0.0) -> None:
     """Raise ValueError naming the first joint outside its limits (less a margin)."""
-    lo, hi = JOINT_LIMITS_RAD[:, 0] + margin_rad, JOINT_LIMITS_RAD[:, 1] - margin_rad
-    bad = np.flatnonzero((q_rad < lo) | (q_rad > hi))
-    if bad.size:
-        j = int(bad[0])
-        raise ValueError(
-            f"joint {j + 1} at {math.degrees(q_rad[j]):.1f}° is outside its limits "
-            f"±{math.degrees(JOINT_LIMITS_RAD[j, 1]):.1f}° (margin {math.degrees(margin_rad):.1f}°)"
-        )
+    q = q_rad.tolist()  # scalars: this runs before every position command
+    for j, hi in _LIMITED_JOINTS:
+        if abs(q[j]) > hi - margin_rad:
+            _raise_limit(q, j, margin_rad)
+
+
+def _raise_limit(q: list[float], j: int, margin_rad: float) -> None:
+    raise ValueError(
+        f"joint {j + 1} at {math.degrees(q[j]):.1f}° is outside its limits "
+        f"±{math.degrees(JOINT_LIMITS_RAD[j, 1]):.1f}° (margin {math.degrees(margin_rad):.1f}°)"
+    )
 
 
 def _chain_scalar(q: np.ndarray, tool_offset_m: float) -> tuple[list, list, list, list]:
@@ -162,7 +168,7 @@ def joint_velocities(
     so the tool's total angular velocity is ω^R + spin_rate·z_tool, as in the paper.
     """
     omega = np.asarray(omega_in_base, dtype=float)
-    if omega.shape != (3,) or not np.all(np.isfinite(omega)):
+    if omega.shape != (3,) or not math.isfinite(float(omega.sum())):
         raise ValueError(f"omega_in_base must be 3 finite values, got {omega_in_base!r}")
     if not math.isfinite(spin_rate):
         raise ValueError(f"spin_rate must be finite, got {spin_rate!r}")

@@ -31,7 +31,7 @@ def _tau(tau: Sequence[float]) -> np.ndarray:
     t = np.asarray(tau, dtype=float)
     if t.shape != (3,):
         raise ValueError(f"tau must have 3 components, got shape {t.shape}")
-    if not np.all(np.isfinite(t)):
+    if not math.isfinite(float(t.sum())):
         raise ValueError(f"tau must be finite, got {t}")
     return t
 

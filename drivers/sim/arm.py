@@ -130,7 +130,7 @@ class SimArm:
 
     def send_joint_velocities(self, qd_rad_s: np.ndarray) -> None:
         qd = np.asarray(qd_rad_s, dtype=float)
-        if qd.shape != (7,) or not np.all(np.isfinite(qd)):
+        if qd.shape != (7,) or not math.isfinite(float(qd.sum())):
             raise ValueError(f"joint velocity command must be 7 finite values, got {qd_rad_s!r}")
         self._check_speed(qd)
         self._advance()
@@ -141,7 +141,7 @@ class SimArm:
 
     def send_joint_positions(self, q_rad: np.ndarray) -> None:
         q = np.asarray(q_rad, dtype=float)
-        if q.shape != (7,) or not np.all(np.isfinite(q)):
+        if q.shape != (7,) or not math.isfinite(float(q.sum())):
             raise ValueError(f"joint position command must be 7 finite values, got {q_rad!r}")
         try:
             kin.check_joint_limits(q)
