@@ -205,7 +205,13 @@ def load_log(
     protocol, sha = None, None
     notes: list[str] = []
     version = (trial or {}).get("log_schema_version", "")
-    if version and version.split(".")[0] != record.LOG_SCHEMA_VERSION.split(".")[0]:
+    if version and version.split(".")[0] not in record.SUPPORTED_LOG_SCHEMA_MAJORS:
+        raise LogError(
+            path,
+            f"log schema version {version} is not supported (this analysis reads "
+            f"{', '.join(m + '.x' for m in record.SUPPORTED_LOG_SCHEMA_MAJORS)}); use a matching valve release",
+        )
+    if version and version != record.LOG_SCHEMA_VERSION:
         notes.append(f"log schema version {version}; this analysis reads {record.LOG_SCHEMA_VERSION}")
     proto_meta = metadata.get(record.META_PROTOCOL)
     if proto_meta is not None:

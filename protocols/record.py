@@ -13,6 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 LOG_SCHEMA_VERSION = "1.0"
+# Major versions a reader of this release understands (a minor bump only adds fields).
+SUPPORTED_LOG_SCHEMA_MAJORS = ("1",)
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 

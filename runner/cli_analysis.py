@@ -131,9 +131,8 @@ def analyze(
         f"wrote {escape(str(report.trials_csv))}, cases.csv, summary.md, summary.json"
         + (f" and {len(report.figures)} figure(s)" if report.figures else "")
     )
-    if analysis.skipped or not analysis.results:
-        if not analysis.results:
-            err.print("[red]error:[/] no trial log could be analysed")
+    if not analysis.results:  # skipped files are reported above; only "nothing analysed" fails the command
+        err.print("[red]error:[/] no trial log could be analysed")
         raise typer.Exit(EXIT_BAD_INPUT)
 
 

@@ -122,6 +122,7 @@ def write_trial(
     compression: CompressionType = CompressionType.ZSTD,
     extra_topics: bool = True,
     with_trial: bool = True,
+    trial_overrides: dict[str, str] | None = None,
 ) -> Written:
     """Write one trial log. ``truncate_at_tick``: flush there, write on, never finish (a killed writer)."""
     n1_0 = math.tan(math.radians(tilt_y0_deg))
@@ -145,6 +146,7 @@ def write_trial(
         "started_utc": "2025-01-01T00:00:00Z",
     }  # fmt: skip
     assert set(trial) == set(record.TRIAL_KEYS)
+    trial.update(trial_overrides or {})
     if with_trial:
         w.add_metadata(record.META_TRIAL, trial)
     pj = protocol_json(rate_hz=rate_hz, torque_radius_nm=torque_radius_nm)
@@ -602,9 +604,8 @@ def test_cli_analyze_reports_bad_input_by_file_and_still_analyses_the_rest(cli, 
     missing = tmp_path / "missing.mcap"
     out = tmp_path / "out"
     res = cli("analyze", good, tmp_path / "notmcap.mcap", anon, missing, "--out", out, "--no-figures")
-    assert res.exit_code == 1
+    assert res.exit_code == 0  # non-zero only when nothing could be analysed (the next test)
     assert "Traceback" not in res.output
-    assert isinstance(res.exception, SystemExit)  # a clean typer.Exit, not an escaped error
     assert f"{tmp_path / 'notmcap.mcap'}: not an MCAP file" in res.output
     assert f'{anon}: no "trial" metadata record' in res.output
     assert f"{missing}: no such file or directory" in res.output
@@ -612,6 +613,19 @@ def test_cli_analyze_reports_bad_input_by_file_and_still_analyses_the_rest(cli, 
     assert "not converged: p1_y+3" in res.output and "never stayed below" in res.output  # 8 s is too short
     assert pd.read_csv(out / "trials.csv")["file"].tolist() == [str(good)]
     assert "notmcap.mcap" in (out / "summary.md").read_text(encoding="utf-8")  # skipped files listed
+
+
+def test_an_unsupported_log_schema_version_is_refused_by_name(tmp_path):
+    from analysis import LogError
+
+    w = write_trial(
+        tmp_path / "future.mcap", duration_s=2.0, extra_topics=False, trial_overrides={"log_schema_version": "2.0"}
+    )
+    with pytest.raises(LogError, match=r"future\.mcap.*log schema version 2\.0 is not supported"):
+        load_log(w.path)
+    older_minor = write_trial(tmp_path / "minor.mcap", duration_s=2.0, extra_topics=False,
+                              trial_overrides={"log_schema_version": "1.0"})  # fmt: skip
+    assert load_log(older_minor.path).trial["log_schema_version"] == "1.0"
 
 
 def test_cli_analyze_with_nothing_to_analyse_fails_clearly(cli, tmp_path):
@@ -646,3 +660,16 @@ def test_cli_inspect_bad_input(cli, tmp_path):
     res = cli("inspect", anon)
     assert res.exit_code == 1 and 'no "trial" metadata record' in res.output and "/controller/state" in res.output
     assert "Traceback" not in res.output
+
+
+def test_the_shipped_sample_session_analyses_out_of_the_box(tmp_path):
+    """data/sample is a real dry-run session (make sample-data): the analysis reads it as shipped."""
+    sample = Path(__file__).resolve().parents[1] / "data" / "sample"
+    analysis = analyze_paths([sample])
+    assert not analysis.skipped
+    rows = {r.row["trial_id"]: r.row for r in analysis.results}
+    assert set(rows) == {"A_tx+0_ty-15_r0", "A_tx+0_ty+15_r0"}
+    for row in rows.values():
+        assert row["driver"] == "sim" and row["status"] == "finished" and not row["truncated"]
+        assert abs(row["start_tilt_y_deg"]) == pytest.approx(15.0, abs=0.3)
+        assert abs(row["end_tilt_y_deg"]) < 0.25 * abs(row["start_tilt_y_deg"])  # the law worked
