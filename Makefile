@@ -4,7 +4,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench sample-data clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -12,8 +12,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# The dry run of the paper's hardware grid (18 trials), then its report. Replaces runs/demo.
 demo: $(STAMP)
+	rm -rf runs/demo
 	$(BIN)/valve run protocols/paper-hardware.toml --sim --out runs/demo --yes
+	$(BIN)/valve analyze runs/demo --out runs/demo/report
+
+# The small sample session shipped in data/ (two short trials at 10 Hz, deterministic).
+sample-data: $(STAMP)
+	rm -rf data/sample
+	$(BIN)/valve run protocols/paper-hardware.toml --sim --out data/sample --yes --limit 2 \
+		--set "grid.tilt_y0_deg=[-15.0,15.0]" --set controller.rate_hz=10 --set controller.duration_s=20
 
 test: $(STAMP)
 	$(BIN)/ruff check .
