@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,6 +59,24 @@ def window_text(window: str, settled_fraction: float) -> str:
     return f"settled window: the last {frac} of the correction phase"
 
 
+def _analyze_one(f: Path, params: dict) -> tuple[Path, TrialResult | None, Skipped | None, int]:
+    try:
+        log = load_log(f)
+        return f, analyze_trial(log, **params), None, log.n_messages
+    except LogError as e:
+        return f, None, Skipped(e.path, e.reason), 0
+    except (ValueError, TypeError, KeyError) as e:  # data the record format does not allow
+        return f, None, Skipped(f, f"cannot analyse: {type(e).__name__}: {e}"), 0
+
+
+def _figures_one(result: TrialResult, figures_dir: Path, stem: str, filter_hz, settled_fraction) -> list[Path]:
+    return trial_figures(result, figures_dir, stem=stem, filter_hz=filter_hz, settled_fraction=settled_fraction)
+
+
+def _default_jobs() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
 def analyze_paths(
     paths: Iterable[str | Path],
     *,
@@ -67,48 +87,60 @@ def analyze_paths(
     figures_dir: Path | None = None,
     filter_hz: float | None = DEFAULT_FILTER_HZ,
     progress: Callable[[int, int, Path], None] | None = None,
+    jobs: int | None = None,
 ) -> Analysis:
     """Load and analyse every log under ``paths`` (each file read once, then let go).
 
     Files that fail (not MCAP, no "trial" metadata, undecodable) are skipped with their reason.
-    ``figures_dir``: write each trial's figures there as it is analysed. ``progress(done, total,
-    file)`` is called after each file.
+    ``figures_dir``: write each trial's figures there. ``progress(done, total, file)`` is called
+    after each file. ``jobs``: worker processes (default: one per core, at most 2); files are
+    independent, and the figures (about 1 s a trial) dominate the time.
     """
     files, skipped = find_logs(paths)
     analysis = Analysis([], list(skipped), settled_fraction=settled_fraction, window=window)
-    stems: set[str] = set()
-    for i, f in enumerate(files, start=1):
-        try:
-            log = load_log(f)
-            result = analyze_trial(
-                log,
-                threshold_nm=threshold_nm,
-                window=window,
-                settled_fraction=settled_fraction,
-                min_hold_s=min_hold_s,
-                filter_hz=filter_hz,
-            )
-        except LogError as e:
-            analysis.skipped.append(Skipped(e.path, e.reason))
-        except (ValueError, TypeError, KeyError) as e:  # data the record format does not allow
-            analysis.skipped.append(Skipped(f, f"cannot analyse: {type(e).__name__}: {e}"))
-        else:
-            analysis.messages += log.n_messages
-            analysis.results.append(result)
-            if figures_dir is not None:
-                stem = result.trial_id
-                k = 1
-                while stem in stems:  # the same trial id twice (e.g. a crashed .part beside its re-run)
-                    k += 1
-                    stem = f"{result.trial_id}-{k}"
-                stems.add(stem)
-                paths = trial_figures(
-                    result, figures_dir, stem=stem, filter_hz=filter_hz, settled_fraction=settled_fraction
-                )
-                analysis.figures.append((stem, paths))
-        if progress is not None:
-            progress(i, len(files), f)
+    params = dict(threshold_nm=threshold_nm, window=window, settled_fraction=settled_fraction,
+                  min_hold_s=min_hold_s, filter_hz=filter_hz)  # fmt: skip
+    jobs = _default_jobs() if jobs is None else max(1, jobs)
+    pool = ProcessPoolExecutor(max_workers=jobs) if jobs > 1 and len(files) > 1 else None
+    try:
+        outcomes = pool.map(_analyze_one, files, [params] * len(files)) if pool else (
+            _analyze_one(f, params) for f in files
+        )
+        for done, (f, result, skip, n_messages) in enumerate(outcomes, start=1):  # in file order
+            if skip is not None:
+                analysis.skipped.append(skip)
+            else:
+                analysis.messages += n_messages
+                analysis.results.append(result)
+            if progress is not None and figures_dir is None:
+                progress(done, len(files), f)
+        if figures_dir is not None:
+            stems = _unique_stems([r.trial_id for r in analysis.results])
+            args = (analysis.results, [figures_dir] * len(stems), stems, [filter_hz] * len(stems),
+                    [settled_fraction] * len(stems))  # fmt: skip
+            made = pool.map(_figures_one, *args) if pool else map(_figures_one, *args)
+            for i, (stem, figs) in enumerate(zip(stems, made, strict=True), start=1):
+                analysis.figures.append((stem, figs))
+                if progress is not None:
+                    progress(i, len(stems), Path(analysis.results[i - 1].row["file"]))
+    finally:
+        if pool is not None:
+            pool.shutdown()
     return analysis
+
+
+def _unique_stems(trial_ids: list[str]) -> list[str]:
+    """Figure name stems: the trial id, numbered when it repeats (a crashed .part beside its re-run)."""
+    seen: set[str] = set()
+    out = []
+    for tid in trial_ids:
+        stem, k = tid, 1
+        while stem in seen:
+            k += 1
+            stem = f"{tid}-{k}"
+        seen.add(stem)
+        out.append(stem)
+    return out
 
 
 def _json_safe(v: object) -> object:
