@@ -20,6 +20,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Patch
+from matplotlib.ticker import MaxNLocator
 
 from .metrics import VARIABLES, TrialResult, settled_window, vdot_factor, vdot_zero_crossings
 from .signal import DEFAULT_FILTER_HZ, lowpass
@@ -34,7 +35,7 @@ __all__ = [
     "trial_figures",
 ]
 
-_DPI = 120
+_DPI = 100
 _LABELS = {
     "tilt_x_deg": "θx (°)",
     "tilt_y_deg": "θy (°)",
@@ -43,9 +44,14 @@ _LABELS = {
 }
 
 
-def _figure(w: float, h: float, layout: str = "tight") -> Figure:
+def _figure(w: float, h: float, layout: str | None = None, **margins: float) -> Figure:
+    """A figure on its own Agg canvas. Per-trial figures use fixed margins: a layout engine renders
+    the figure once more to measure it, which doubles the cost of an 18-trial report."""
     fig = Figure(figsize=(w, h), dpi=_DPI, layout=layout)
     FigureCanvasAgg(fig)
+    if layout is None:
+        fig.subplots_adjust(**{"left": 0.12, "right": 0.95, "bottom": 0.1, "top": 0.9, "hspace": 0.3,
+                               "wspace": 0.3, **margins})  # fmt: skip
     return fig
 
 
@@ -94,6 +100,7 @@ def plot_torque_plane(
     ax.axhline(0, color="0.8", lw=0.6, zorder=0)
     ax.axvline(0, color="0.8", lw=0.6, zorder=0)
     ax.set_aspect("equal", adjustable="datalim")
+    ax.xaxis.set_major_locator(MaxNLocator(6))  # N·m tick labels are long: keep them apart
     ax.set_xlabel("τx (N·m)")
     ax.set_ylabel("τy (N·m)")
     filt = f"Butterworth low-pass {filter_hz:g} Hz (display only)" if filter_hz else "unfiltered"
@@ -143,14 +150,14 @@ def plot_n_plane(state: pd.DataFrame, path: Path, *, title: str = "", panels: in
     tc, c1, c2, _ = _crossing_points(state)
     cols = 2 if panels > 1 else 1
     rows = math.ceil(panels / cols)
-    fig = _figure(5.0 * cols, 4.4 * rows)
+    fig = _figure(5.0 * cols, 4.4 * rows, top=0.92, hspace=0.35)
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     # A square view around the trajectory and the origin (the equilibrium).
     x_lo, x_hi = (min(float(np.nanmin(n1)), 0.0), max(float(np.nanmax(n1)), 0.0)) if t.size else (-1.0, 1.0)
     y_lo, y_hi = (min(float(np.nanmin(n2)), 0.0), max(float(np.nanmax(n2)), 0.0)) if t.size else (-1.0, 1.0)
     half = 0.55 * max(x_hi - x_lo, y_hi - y_lo, 1e-6)
     cx, cy = 0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)
-    g1, g2 = np.meshgrid(np.linspace(cx - half, cx + half, 241), np.linspace(cy - half, cy + half, 241))
+    g1, g2 = np.meshgrid(np.linspace(cx - half, cx + half, 161), np.linspace(cy - half, cy + half, 161))
     for k, ax in enumerate(axes):
         if k >= panels:
             ax.set_visible(False)
@@ -203,7 +210,7 @@ def plot_tilt(
 ) -> Path:
     """Roll (θx) and pitch (θy) error over the trial; the settled window shaded."""
     t = _rel_time(state)
-    fig = _figure(7.0, 3.8)
+    fig = _figure(7.0, 3.8, bottom=0.14, top=0.88)
     ax = fig.add_subplot()
     ax.plot(t, state["tilt_x_deg"].to_numpy(dtype=float), color="tab:orange", lw=1.2, label="roll θx")
     ax.plot(t, state["tilt_y_deg"].to_numpy(dtype=float), color="tab:blue", lw=1.2, label="pitch θy")
