@@ -122,6 +122,18 @@ def forward_kinematics(q: Sequence[float], tool_offset_m: float = 0.0) -> np.nda
     return _chain(_as_q(q), float(tool_offset_m))[2]
 
 
+def gripper_transform(offset_m: float = ROBOTIQ_2F85_OFFSET_M, yaw_rad: float = 0.0) -> np.ndarray:
+    """T_G^E: the gripper frame in the flange frame, `offset_m` along the flange z and turned by
+    `yaw_rad` about it (how the gripper is mounted; the fingers' closing line is the gripper's x)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return transform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), [0.0, 0.0, offset_m])
+
+
+def gripper_pose(q: Sequence[float], t_gripper_in_flange: np.ndarray) -> np.ndarray:
+    """T_G^R = FK(q)·T_G^E (eq. 29's second line) for any gripper transform."""
+    return forward_kinematics(q) @ np.asarray(t_gripper_in_flange, dtype=float)
+
+
 def _jacobian_from_chain(axes: list, origins: list, tool: np.ndarray) -> np.ndarray:
     px, py, pz = tool[:3, 3].tolist()
     cols = []

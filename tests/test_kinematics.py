@@ -61,6 +61,15 @@ def test_joint7_is_antiparallel_to_tool_z_and_passes_through_the_tool_point() ->
     assert np.allclose(jac[:3, 6], 0.0, atol=1e-12)
 
 
+def test_gripper_transform_matches_the_tool_offset_and_turns_about_z() -> None:
+    q = kin.HOME_Q_RAD + 0.2
+    assert np.allclose(kin.gripper_pose(q, kin.gripper_transform(TOOL)), kin.forward_kinematics(q, TOOL))
+    turned = kin.gripper_pose(q, kin.gripper_transform(TOOL, math.pi / 2))
+    tool = kin.forward_kinematics(q, TOOL)
+    assert np.allclose(turned[:3, 3], tool[:3, 3]) and np.allclose(turned[:3, 2], tool[:3, 2])
+    assert np.allclose(turned[:3, 0], tool[:3, 1])  # x_G along the flange's y after a quarter turn
+
+
 def test_reduced_jacobian_condition_at_home() -> None:
     assert np.linalg.cond(kin.geometric_jacobian(kin.HOME_Q_RAD, TOOL)[:, :6]) == pytest.approx(26, abs=1.0)
 
