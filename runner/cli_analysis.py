@@ -17,12 +17,15 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from runner import ui
+
 # Exit codes: 0 every input analysed; 1 some input skipped (bad file, missing path) or no trial at all.
 EXIT_BAD_INPUT = 1
 
 
 def _consoles() -> tuple[Console, Console]:
-    return Console(highlight=False), Console(stderr=True, highlight=False, soft_wrap=True)
+    width = ui.console.width  # wide enough for the tables in a pipe or a CI log, as `valve run`
+    return Console(highlight=False, width=width), Console(stderr=True, highlight=False, soft_wrap=True, width=width)
 
 
 def _table(title: str, header: list[str], rows: list[list[str]]) -> Table:
