@@ -1,4 +1,4 @@
-"""The simulated valve world: a valve at T_V^R, the spring contact model, and an F/T sensor under it.
+"""The simulated valve world: a valve at T_V^R, a contact model (the paper's springs by default), an F/T sensor.
 
 The world reads the *true* tool pose from the simulated arm, so kinematic calibration error and
 joint compliance show up in the torques exactly as they would on hardware. The sensor adds the
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -34,15 +35,46 @@ class ContactParams:
     capture_radius_m: float = 0.03  # the fingers close on the valve only if the tool point is this close
 
 
+class ContactModel(Protocol):
+    """The physics of the grasp: the wrench the gripper applies to a freely turning valve.
+
+    The gripper's pose in {V} is R_G(n1, n2)·Rz(θ) at p_G; the answer is (F, τ) on the valve in {V},
+    τ about the valve origin, at the valve's quasi-static equilibrium angle.
+    """
+
+    def wrench_on_valve(
+        self, theta: float, n1: float, n2: float, p_g: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class SpringContact:
+    """The paper's closed-form spring model (eqs. 1–13): the default, and fast."""
+
+    def __init__(self, params: ContactParams) -> None:
+        self.params = params
+
+    def wrench_on_valve(self, theta: float, n1: float, n2: float, p_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self.params
+        tau = gripper_torque(theta, n1, n2, k=c.k_n_per_m, r_g=c.r_g_m, r_v=c.r_v_m, p_g=p_g)  # eq. 13
+        return 2.0 * c.k_n_per_m * p_g, tau  # f⁺ + f⁻ (eqs. 11–12), τ_G
+
+
 class ValveWorld:
-    """Contact between the simulated gripper and a freely turning valve (eqs. 1–13)."""
+    """Contact between the simulated gripper and a freely turning valve."""
 
     def __init__(
-        self, arm: SimArm, t_valve_in_base: np.ndarray, contact: ContactParams, mount: SensorMountFrame
+        self,
+        arm: SimArm,
+        t_valve_in_base: np.ndarray,
+        contact: ContactParams,
+        mount: SensorMountFrame,
+        *,
+        model: ContactModel | None = None,
     ) -> None:
         self.arm = arm
         self.t_valve_in_base = np.asarray(t_valve_in_base, dtype=float)
         self.contact = contact
+        self.model: ContactModel = model if model is not None else SpringContact(contact)
         self.mount = mount
         self.in_contact = False
         self._grasp_point: np.ndarray | None = None  # where the closing fingers centred the valve, in {V}
@@ -63,9 +95,7 @@ class ValveWorld:
             self._set_contact(False)  # the fingers missed the valve
             return np.zeros(3), np.zeros(3)
         n1, n2, theta = spin_angle(t_gv[:3, :3])
-        c = self.contact
-        tau = gripper_torque(theta, n1, n2, k=c.k_n_per_m, r_g=c.r_g_m, r_v=c.r_v_m, p_g=p_g)  # eq. 13
-        force = 2.0 * c.k_n_per_m * p_g  # f⁺ + f⁻ (eqs. 11–12)
+        force, tau = self.model.wrench_on_valve(theta, n1, n2, p_g)
         self._set_contact(True, force, tau, p_g)
         return force, tau
 
