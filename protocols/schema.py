@@ -148,7 +148,10 @@ class ControllerConfig:
     duration_s: float = _param("float", _MISSING, _gt(0.0))
     spin_rate_rad_s: float = _param("float", 1.0, _NONZERO)  # ω^G of the last joint
     rate_hz: int = _param("int", 100, _within(1, 1000))
-    admittance: str = _param("str", "constant", _NONEMPTY)  # the names are checked by the runner
+    # Rotational admittance policy (docs/admittance.md): "constant" is the paper's β; "rate-limited"
+    # keeps the correction rate at the start's level as the torque shrinks, up to beta_max.
+    admittance: str = _param("str", "constant", _one_of("constant", "rate-limited"))
+    beta_max: float = _param("float", 0.0, _ge(0.0, "rad/(N·m·s); the rate-limited policy's ceiling"))
     stop: StopConfig = field(default_factory=StopConfig, metadata={"kind": "table", "cls": StopConfig})
 
 
@@ -167,6 +170,8 @@ class ArmConfig:
 class SafetyConfig:
     max_torque_nm: float = _param("float", 1.5, _gt(0.0), _lt(2.0, "the Mini40's torque range is ±2 N·m"))
     max_correction_deg: float = _param("float", 25.0, _gt(0.0), _le(90.0))
+    # The admittance policy never turns z_G faster than this (any policy; β is clamped to respect it).
+    max_correction_rate_deg_s: float = _param("float", 5.0, _gt(0.0), _le(30.0))
     max_joint_speed_rad_s: float = _param(
         "float", 0.5, _gt(0.0), _le(_GEN3_MAX_JOINT_SPEED_RAD_S, "the Gen3's 70 °/s limit")
     )
@@ -587,6 +592,13 @@ def _check_consistency(p: Protocol, ctx: _Context) -> None:
             f"must be <= safety.max_joint_speed_rad_s ({p.safety.max_joint_speed_rad_s:g}), "
             "or every fast command would trip the safety layer",
             p.arm.max_joint_speed_rad_s,
+        )
+    c = p.controller
+    if c.admittance == "rate-limited" and not c.beta_max > c.beta:
+        raise ctx.fail(
+            "controller.beta_max",
+            f"the rate-limited policy needs beta_max > controller.beta ({c.beta:g})",
+            c.beta_max,
         )
     for key in ("min_duration_s", "hold_s"):
         value = getattr(p.controller.stop, key)

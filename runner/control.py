@@ -240,3 +240,95 @@ def haptic_step(
     qd = kin.joint_velocities(q_rad, omega_r, spin_rate, tool_offset_m, jacobian=jac)  # eq. 20
     n_dot = misalignment_rate(n, tau, beta)
     return HapticStep(n, tau, omega_r, qd, lyapunov(n), lyapunov_rate(n, n_dot), t_gv)
+
+
+# -- rotational admittance policies (docs/admittance.md) ------------------------------------------
+
+
+class ConstantAdmittance:
+    """The paper's constant β, clamped only by the correction-rate safety limit."""
+
+    name = "constant"
+
+    def __init__(self, beta: float, *, max_rate_rad_s: float) -> None:
+        self.beta0 = _beta(beta)
+        self.max_rate_rad_s = _positive("max_rate_rad_s", max_rate_rad_s)
+
+    def beta(self, tau_xy_nm: float, tau_xy_filtered_nm: float) -> float:
+        """β for this tick from the measured and the low-passed torque-plane radius (N·m)."""
+        _radius("tau_xy_nm", tau_xy_nm)
+        _radius("tau_xy_filtered_nm", tau_xy_filtered_nm)
+        return _rate_clamp(self.beta0, tau_xy_nm, self.max_rate_rad_s)
+
+
+class RateLimitedAdmittance:
+    """A state-dependent β(τ): hold the correction rate at its early peak as the torque shrinks.
+
+    β = min(β_max, β0·τ_ref / max(‖τ_f‖, ‖τ‖)), then the rate clamp, with ‖τ_f‖ the low-passed
+    torque-plane radius and τ_ref its largest value so far. While the torque grows, β is the paper's
+    β0; as it shrinks β grows, so the correction rate |ż_G| ≤ β‖τ‖ stays at β0·τ_ref — the constant
+    law's own peak — until the ceiling β_max takes over, which sets the final decay rate
+    β_max·k·r_G·r_V (best a little below the spin rate ω^G: docs/admittance.md). The gain comes from
+    the filtered torque, and from the measured one only to keep the rate bound; the law itself uses
+    the measured torque.
+    """
+
+    name = "rate-limited"
+
+    def __init__(self, beta: float, *, beta_max: float, max_rate_rad_s: float) -> None:
+        self.beta0 = _beta(beta)
+        self.beta_max = _beta(beta_max)
+        if self.beta_max < self.beta0:
+            raise ValueError(f"beta_max ({beta_max}) must be >= beta ({beta})")
+        self.max_rate_rad_s = _positive("max_rate_rad_s", max_rate_rad_s)
+        self.tau_ref_nm = 0.0
+
+    def beta(self, tau_xy_nm: float, tau_xy_filtered_nm: float) -> float:
+        raw = _radius("tau_xy_nm", tau_xy_nm)
+        filtered = _radius("tau_xy_filtered_nm", tau_xy_filtered_nm)
+        self.tau_ref_nm = max(self.tau_ref_nm, filtered)
+        scale = max(filtered, raw)
+        beta = self.beta_max if scale <= 0.0 else min(self.beta_max, self.beta0 * max(1.0, self.tau_ref_nm / scale))
+        return _rate_clamp(beta, raw, self.max_rate_rad_s)
+
+
+def make_admittance(
+    name: str, *, beta: float, beta_max: float = 0.0, max_rate_rad_s: float
+) -> ConstantAdmittance | RateLimitedAdmittance:
+    """The policy a protocol names (controller.admittance)."""
+    if name == ConstantAdmittance.name:
+        return ConstantAdmittance(beta, max_rate_rad_s=max_rate_rad_s)
+    if name == RateLimitedAdmittance.name:
+        return RateLimitedAdmittance(beta, beta_max=beta_max, max_rate_rad_s=max_rate_rad_s)
+    raise ValueError(f"unknown admittance policy {name!r}: use 'constant' or 'rate-limited'")
+
+
+def correction_rate(n: Sequence[float], tau: Sequence[float], beta: float) -> float:
+    """|ż_G| = β‖τ × z_G‖ (rad/s): how fast the law turns the gripper axis (eq. 14)."""
+    n1, n2 = _n(n)
+    t0, t1, t2 = _tau(tau).tolist()
+    s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    z0, z1, z2 = n1 / s, n2 / s, 1.0 / s
+    c = (t1 * z2 - t2 * z1, t2 * z0 - t0 * z2, t0 * z1 - t1 * z0)
+    return _beta(beta) * math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+
+
+def _rate_clamp(beta: float, tau_xy_nm: float, max_rate_rad_s: float) -> float:
+    # |ż_G| = β‖τ × z_G‖ ≤ β‖τ_xy‖ (τ_z = 0 after eq. 30), so this β keeps the rate within the limit.
+    if tau_xy_nm * beta > max_rate_rad_s:
+        return max_rate_rad_s / tau_xy_nm
+    return beta
+
+
+def _radius(name: str, value: float) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and v >= 0.0):
+        raise ValueError(f"{name} must be a finite radius >= 0, got {value!r}")
+    return v
+
+
+def _positive(name: str, value: float) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return v
