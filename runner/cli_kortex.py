@@ -1,8 +1,12 @@
-"""`valve arm status|home|clear-faults HOST`: lab commands for the Kinova Gen3.
+"""Kinova Gen3 lab commands: `valve robot check|home|clear-faults --host H`, `valve arm status|home|clear-faults HOST`.
 
-runner/cli.py wires these in with `cli_kortex.register(app)`. Credentials come from VALVE_KORTEX_USER /
-VALVE_KORTEX_PASSWORD or the config file (docs/kortex.md), never from the command line, so they do not end
-up in shell history or in `ps`.
+runner/cli.py wires both sub-apps in with `cli_kortex.register(app)`. Output goes through runner/ui.py's console.
+Credentials come from VALVE_KORTEX_USER / VALVE_KORTEX_PASSWORD or the config file (docs/kortex.md), never from
+the command line, so they do not end up in shell history or in `ps`.
+
+`check` and `status` only read: they open the sessions with the driver's `connect()` (no command mode, no
+Stop(), no servoing-mode change), so they cannot disturb another client driving the arm. `home` moves the arm
+(after a confirmation, unless --yes) and waits a bounded time; `clear-faults` clears faults on request.
 """
 
 from __future__ import annotations
@@ -10,25 +14,35 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import time
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, NoReturn
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, NoReturn
 
+import numpy as np
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
+
+from runner.ui import console
 
 if TYPE_CHECKING:
     from drivers.kortex import KortexArm, KortexStatus
 
-console = Console()
-
 _HOST = typer.Argument(..., metavar="HOST", help="The arm's address (Kinova's default is 192.168.1.10).")
+_HOST_OPT = typer.Option(..., "--host", metavar="HOST", help="The arm's address (Kinova's default is 192.168.1.10).")
 _YES = typer.Option(False, "--yes", "-y", help="Do not ask for confirmation.")
+_TIMEOUT = typer.Option(30.0, "--timeout", min=0.1, max=300.0, help="Longest wait for the move to end (s).")
+
+# Hardware facts (reference/hardware.md) for the plausibility checks of `robot check`.
+_TORQUE_LIMIT_NM = (39.0, 39.0, 39.0, 39.0, 9.0, 9.0, 9.0)
+_REACH_M = 1.5  # no Gen3 tool point is this far from the base
+_TOOL_FROM_FLANGE_M = 0.5  # no tool frame is this far from the flange
+_FEEDBACK_AGE_S = 2.0
 
 
 def _fail(exc: Exception) -> NoReturn:
-    console.print(f"[red]error:[/] {escape(str(exc))}")
+    console.print(f"[red]error:[/] {escape(str(exc))}", soft_wrap=True, highlight=False)
     raise typer.Exit(1)
 
 
@@ -70,16 +84,23 @@ def _status_table(host: str, st: KortexStatus) -> Table:
     return table
 
 
-def _status_json(host: str, st: KortexStatus) -> str:
+def _status_dict(host: str, st: KortexStatus) -> dict[str, Any]:
     js = st.joint_state
-    return json.dumps({
+    return {
         "host": host, "active_state": st.active_state, "servoing_mode": st.servoing_mode,
         "in_fault": st.in_fault, "ready": st.ready, "faults": st.faults,
         "base_fault_banks": list(st.base_fault_banks),
         "actuator_fault_banks": [list(b) for b in st.actuator_fault_banks],
         "q_rad": js.q_rad.tolist(), "qd_rad_s": js.qd_rad_s.tolist(),
         "tau_nm": None if js.tau_nm is None else js.tau_nm.tolist(),
-    })  # fmt: skip
+    }  # fmt: skip
+
+
+def _status_json(host: str, st: KortexStatus) -> str:
+    return json.dumps(_status_dict(host, st))
+
+
+# ---- `valve arm ...` (HOST as an argument) ----------------------------------------------------------------
 
 
 def status(
@@ -98,25 +119,28 @@ def status(
     raise typer.Exit(1 if st.in_fault else 0)
 
 
-def home(
-    host: str = _HOST,
-    yes: bool = _YES,
-    timeout_s: float = typer.Option(30.0, "--timeout", min=0.1, help="Longest wait for the move to end (s)."),
-) -> None:
-    """Move the arm to its stored Home pose (the firmware plans the move) and wait for it to end."""
+def _home(host: str, yes: bool, timeout_s: float, clear_command: str) -> None:
     with _connected(host) as arm:
         st = arm.status()
         if st.in_fault:
-            _fail(RuntimeError(f"the arm is in fault ({st.faults}); inspect it, then `valve arm clear-faults {host}`"))
+            _fail(RuntimeError(f"the arm is in fault ({st.faults}); inspect it, then `{clear_command}`"))
         if not yes:
             typer.confirm(f"Move the arm at {host} to Home now? Keep a hand on the emergency stop", abort=True)
         console.print(f"moving to Home (at most {timeout_s:g} s; Ctrl-C stops the arm)…")
-        arm.move_to_action("Home", timeout_s=timeout_s)
+        try:
+            arm.move_to_action("Home", timeout_s=timeout_s)
+        except KeyboardInterrupt:
+            console.print("[yellow]interrupted (Ctrl-C)[/]: Stop() sent, the arm is not at Home")
+            raise typer.Exit(130) from None
     console.print("[green]at Home[/]")
 
 
-def clear_faults(host: str = _HOST, yes: bool = _YES) -> None:
-    """Clear the arm's faults: the operator's explicit request, once the cause is understood."""
+def home(host: str = _HOST, yes: bool = _YES, timeout_s: float = _TIMEOUT) -> None:
+    """Move the arm to its stored Home pose (the firmware plans the move) and wait for it to end."""
+    _home(host, yes, timeout_s, f"valve arm clear-faults {host}")
+
+
+def _clear_faults(host: str, yes: bool) -> None:
     with _connected(host) as arm:
         st = arm.status()
         if not st.in_fault:
@@ -129,7 +153,216 @@ def clear_faults(host: str = _HOST, yes: bool = _YES) -> None:
     console.print(f"[green]faults cleared[/]: {after.active_state}")
 
 
+def clear_faults(host: str = _HOST, yes: bool = _YES) -> None:
+    """Clear the arm's faults: the operator's explicit request, once the cause is understood."""
+    _clear_faults(host, yes)
+
+
+# ---- `valve robot ...` (--host) ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ToolCheck:
+    """The tool frame the arm reports against the flange computed from its joint angles."""
+
+    pose_m_deg: tuple[float, float, float, float, float, float]  # x y z (m), θx θy θz (°) as reported
+    flange_m: tuple[float, float, float]  # FK of the joints, no tool
+    offset_m: tuple[float, float, float]  # tool frame origin in the flange frame
+    rotation_deg: float  # angle between the tool frame and the flange frame
+
+    @property
+    def distance_m(self) -> float:
+        return float(np.linalg.norm(self.offset_m))
+
+
+def _reported_tool_pose(arm: KortexArm) -> tuple[float, float, float, float, float, float] | None:
+    """The tool pose in the feedback frame that `status()` just read (x y z m, θx θy θz °).
+
+    The driver does not expose it yet (KortexStatus has no tool pose): read the frame it keeps."""
+    fb = getattr(arm, "_fb", None)
+    base = getattr(fb, "base", None)
+    if base is None:
+        return None
+    names = ("tool_pose_x", "tool_pose_y", "tool_pose_z", "tool_pose_theta_x", "tool_pose_theta_y", "tool_pose_theta_z")
+    try:
+        return tuple(float(getattr(base, n)) for n in names)  # type: ignore[return-value]
+    except (AttributeError, TypeError, ValueError):
+        return None
+
+
+def tool_check(q_rad: np.ndarray, pose: tuple[float, float, float, float, float, float]) -> ToolCheck:
+    """Where the reported tool frame sits relative to the flange (kinematics' FK with no tool offset).
+
+    Kortex reports tool_pose_theta_x/y/z as extrinsic X-Y-Z angles (R = Rz·Ry·Rx), in degrees."""
+    from drivers import kinematics as kin
+
+    flange = kin.forward_kinematics(q_rad, 0.0)
+    r_tool = kin.rotation_from_rpy(*(math.radians(a) for a in pose[3:]))
+    t_tool = kin.transform(r_tool, pose[:3])
+    rel = np.linalg.inv(flange) @ t_tool
+    cos = max(-1.0, min(1.0, (float(np.trace(rel[:3, :3])) - 1.0) / 2.0))
+    return ToolCheck(
+        pose_m_deg=pose,
+        flange_m=tuple(float(v) for v in flange[:3, 3]),  # type: ignore[arg-type]
+        offset_m=tuple(float(v) for v in rel[:3, 3]),  # type: ignore[arg-type]
+        rotation_deg=math.degrees(math.acos(cos)),
+    )
+
+
+def plausibility(st: KortexStatus, tool: ToolCheck | None) -> list[tuple[str, bool, str]]:
+    """(what, ok, detail) for each unit and range check on what the arm reported."""
+    from drivers import kinematics as kin
+
+    js = st.joint_state
+    q, qd = np.asarray(js.q_rad, float), np.asarray(js.qd_rad_s, float)
+    checks: list[tuple[str, bool, str]] = []
+    checks.append(("7 joints", q.shape == (7,) and qd.shape == (7,), f"{q.size} positions, {qd.size} velocities"))
+    finite = bool(np.all(np.isfinite(q)) and np.all(np.isfinite(qd)))
+    checks.append(("finite values", finite, "positions and velocities"))
+    lim = kin.JOINT_LIMITS_RAD[:, 1]
+    bad = [j for j in range(min(7, q.size)) if math.isfinite(lim[j]) and abs(q[j]) > lim[j] + 1e-6]
+    checks.append(
+        (
+            "positions within the hardware limits (rad)",
+            not bad,
+            "joints 2, 4, 6 within ±128.9°, ±147.8°, ±120.3°"
+            if not bad
+            else "; ".join(f"joint {j + 1} at {math.degrees(q[j]):.1f}°" for j in bad),
+        )
+    )
+    fast = [j for j in range(min(7, qd.size)) if abs(qd[j]) > kin.JOINT_SPEED_LIMITS_RAD_S[j] + 1e-6]
+    checks.append(
+        (
+            "speeds within the hardware limits (rad/s)",
+            not fast,
+            f"largest {math.degrees(float(np.max(np.abs(qd)))):.2f}°/s"
+            if not fast and qd.size
+            else "; ".join(f"joint {j + 1} at {math.degrees(qd[j]):.1f}°/s" for j in fast),
+        )
+    )
+    if js.tau_nm is not None:
+        tau = np.asarray(js.tau_nm, float)
+        over = [j for j in range(min(7, tau.size)) if not abs(tau[j]) <= 1.5 * _TORQUE_LIMIT_NM[j]]
+        checks.append(
+            (
+                "torques within the actuators' range (N·m)",
+                not over,
+                f"largest {float(np.max(np.abs(tau))):.2f} N·m"
+                if not over
+                else "; ".join(f"joint {j + 1} at {tau[j]:.1f} N·m" for j in over),
+            )
+        )
+    age_s = (time.monotonic_ns() - js.t_mono_ns) / 1e9
+    checks.append(("feedback stamped on the host just now", 0 <= age_s < _FEEDBACK_AGE_S, f"{1e3 * age_s:.1f} ms ago"))
+    if tool is None:
+        checks.append(("tool pose reported", False, "the feedback has no tool pose"))
+    else:
+        reach = float(np.linalg.norm(tool.pose_m_deg[:3]))
+        checks.append(("tool position within reach (m)", reach < _REACH_M, f"{reach:.3f} m from the base"))
+        checks.append(
+            (
+                "tool frame near the flange (m, FK of the joints)",
+                tool.distance_m < _TOOL_FROM_FLANGE_M,
+                f"{1e3 * tool.distance_m:.1f} mm from the flange",
+            )
+        )
+    return checks
+
+
+def _v3(values: tuple[float, ...], spec: str) -> str:
+    """A vector with no "-0.0000" (rounding noise around zero shown as zero)."""
+    digits = int(spec.rsplit(".", 1)[1].rstrip("f"))
+    return "(" + ", ".join(format(round(v, digits) + 0.0, spec) for v in values) + ")"
+
+
+def _tool_table(tool: ToolCheck | None, tool_offset_m: float) -> Table:
+    table = Table(title="tool configuration", show_header=False, title_justify="left")
+    table.add_column("")
+    table.add_column("")
+    if tool is None:
+        table.add_row("reported tool pose", "[yellow]not available[/]")
+        return table
+    table.add_row("tool frame (as the arm reports it)", f"{_v3(tool.pose_m_deg[:3], '+.4f')} m, "
+                  f"{_v3(tool.pose_m_deg[3:], '+.1f')}°")  # fmt: skip
+    table.add_row("flange (valve's FK of the joints)", f"{_v3(tool.flange_m, '+.4f')} m")
+    table.add_row(
+        "arm's tool frame in the flange frame", f"{_v3(tool.offset_m, '+.4f')} m, rotated {tool.rotation_deg:.1f}°"
+    )
+    table.add_row("valve's tool point", f"{tool_offset_m:.3f} m along the flange z (protocol arm.tool_offset_m)")
+    mismatch = math.dist(tool.offset_m, (0.0, 0.0, tool_offset_m))
+    note = (
+        "[green]the arm's tool frame is valve's tool point[/]"
+        if mismatch < 0.005 and tool.rotation_deg < 1.0
+        else f"[yellow]the arm's tool frame is {1e3 * mismatch:.0f} mm from valve's tool point[/]: valve computes "
+        "its tool point from the joint angles, so this only matters to the firmware's own Cartesian moves and "
+        "payload settings (check the tool in the arm's Web App)"
+    )
+    table.add_row("", note)
+    return table
+
+
+def robot_check(
+    host: str = _HOST_OPT,
+    tool_offset_m: float = typer.Option(
+        0.12, "--tool-offset", min=0.0, max=0.5, help="valve's tool point along the flange z (m), for comparison."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print the check as one JSON object."),
+) -> None:
+    """Connect read-only and check the arm: state, faults, tool configuration, joint angles, units. No motion.
+
+    Exit code 0 when the arm is ready and every check passes, 1 otherwise."""
+    with _connected(host) as arm:
+        st = arm.status()
+        pose = _reported_tool_pose(arm)
+    tool = None if pose is None else tool_check(st.joint_state.q_rad, pose)
+    checks = plausibility(st, tool)
+    passed = all(ok for _, ok, _ in checks)
+    if as_json:
+        out = _status_dict(host, st)
+        out["tool"] = None if tool is None else {
+            "pose_m_deg": list(tool.pose_m_deg), "flange_m": list(tool.flange_m),
+            "offset_in_flange_m": list(tool.offset_m), "rotation_deg": tool.rotation_deg,
+        }  # fmt: skip
+        out["checks"] = [{"check": what, "ok": ok, "detail": detail} for what, ok, detail in checks]
+        out["passed"] = passed
+        typer.echo(json.dumps(out))
+    else:
+        console.print(_status_table(host, st))
+        if st.faults:
+            console.print(f"[red]faults:[/] {escape(st.faults)}", soft_wrap=True)
+        console.print(_tool_table(tool, tool_offset_m))
+        table = Table(title="checks (read only: nothing was sent that moves the arm)", title_justify="left")
+        table.add_column("check")
+        table.add_column("")
+        table.add_column("detail")
+        for what, ok, detail in checks:
+            table.add_row(what, "[green]ok[/]" if ok else "[red]FAIL[/]", escape(detail))
+        console.print(table)
+        verdict = (
+            "[green]ready[/]" if st.ready and passed else "[red]in fault[/]" if st.in_fault else "[red]not ready[/]"
+        )
+        console.print(f"Gen3 at {escape(host)}: {verdict}")
+    raise typer.Exit(0 if st.ready and passed else 1)
+
+
+def robot_home(host: str = _HOST_OPT, yes: bool = _YES, timeout_s: float = _TIMEOUT) -> None:
+    """Move the arm to its stored Home pose (asks first unless --yes) and wait at most --timeout for it to end."""
+    _home(host, yes, timeout_s, f"valve robot clear-faults --host {host}")
+
+
+def robot_clear_faults(host: str = _HOST_OPT, yes: bool = _YES) -> None:
+    """Clear the arm's faults: the operator's explicit request, once the cause is understood."""
+    _clear_faults(host, yes)
+
+
 def register(app: typer.Typer) -> None:
+    """Add the `robot` (check, home, clear-faults; --host) and `arm` (status, home, clear-faults; HOST) sub-apps."""
+    robot_app = typer.Typer(name="robot", help="Kinova Gen3 lab commands: check, home, clear-faults.",
+                            no_args_is_help=True)  # fmt: skip
+    robot_app.command(name="check")(robot_check)
+    robot_app.command(name="home")(robot_home)
+    robot_app.command(name="clear-faults")(robot_clear_faults)
+    app.add_typer(robot_app, name="robot")
     arm_app = typer.Typer(name="arm", help="Kinova Gen3 lab commands: status, home, clear-faults.",
                           no_args_is_help=True)  # fmt: skip
     arm_app.command(name="status")(status)
