@@ -29,7 +29,7 @@ from .metrics import (
     vdot_zero_crossings,
 )
 from .report import Analysis, Report, analyze_paths, window_text, write_report
-from .signal import DEFAULT_FILTER_HZ, lowpass
+from .signal import DEFAULT_FILTER_HZ, causal_lowpass, lowpass
 from .summary import (
     CASE_KEYS,
     Summary,
@@ -64,6 +64,7 @@ __all__ = [
     "analyze_trial",
     "case_rows",
     "cases_table",
+    "causal_lowpass",
     "convergence_time",
     "correction_phase",
     "distribution",

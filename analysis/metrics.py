@@ -6,7 +6,9 @@ Definitions (docs/analysis.md repeats them for the lab):
   starts with "correct" up to the next phase event (inclusive); all controller-state samples
   when the log has no such event. Times below are measured from its first sample.
 - Torque-plane radius: ‖τ_xy‖ = √(τx² + τy²) of the torque the law used (in {V}, eq. 30) after a
-  zero-phase 2nd-order Butterworth low-pass at ``filter_hz`` (default 2 Hz; 0 = unfiltered). The
+  causal 2nd-order Butterworth low-pass at ``filter_hz`` (default 2 Hz; 0 = unfiltered), started at
+  steady state: the runner's stop criterion filters exactly so, and a zero-phase filter's end
+  transient would flag a converged trial as not converged. The
   Mini40's noise alone (σ ≈ 0.6 mN·m per axis) crosses Table I's 1.3 mN·m threshold every few
   seconds, so an unfiltered radius never "stays below"; the paper's "final displayed torque plane
   distance" is of filtered data too, and the runner's stop criterion filters the same way.
@@ -14,8 +16,8 @@ Definitions (docs/analysis.md repeats them for the lab):
   threshold; NaN when the last sample is not below it ("never converged"), or when it stays below
   for less than ``min_hold_s``. The threshold is, in order: the caller's value, the protocol's
   controller.stop.torque_radius_nm, 1.3e-3 N·m (Table I). ``held_s``: how long it stayed below.
-- End values: medians over the last revolution of the spin (the samples whose unwrapped θ is
-  within 2π of the last θ); the whole phase when it spans less than a revolution.
+- End values: medians over the last half revolution of the spin (the samples whose unwrapped θ is
+  within π of the last θ: one whole cycle of the torque loop); the whole phase when it is shorter.
 - Settled window: the last third (``settled_fraction``) of the correction phase, by time;
   ``window="whole"``: every controller-state sample of the log.
 """
@@ -31,7 +33,7 @@ import pandas as pd
 from protocols import record
 
 from .load import LoadedLog
-from .signal import DEFAULT_FILTER_HZ, lowpass
+from .signal import DEFAULT_FILTER_HZ, causal_lowpass
 
 __all__ = [
     "DEFAULT_SETTLED_FRACTION",
@@ -131,11 +133,13 @@ def correction_phase(state: pd.DataFrame, events: pd.DataFrame) -> tuple[pd.Data
     return state, "no phase events; all samples used"
 
 
-def last_revolution(theta_rad: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Mask of the samples within one revolution (2π of unwrapped θ) of the last one.
+def last_revolution(theta_rad: np.ndarray, turns: float = 0.5) -> tuple[np.ndarray, bool]:
+    """Mask of the samples within ``turns`` revolutions (of unwrapped θ) of the last one.
 
-    Returns (mask, complete): ``complete`` is False when θ spans less than a revolution, and the
-    mask then selects every sample.
+    The default is half a turn: the torque-plane radius and the kinks of n repeat twice a turn, so
+    half a turn holds one whole cycle — and no more of the approach than a trial that stops half a
+    turn after converging has. Returns (mask, complete): ``complete`` is False when θ spans less
+    than that, and the mask then selects every sample.
     """
     th = np.asarray(theta_rad, dtype=float)
     ok = np.isfinite(th)
@@ -143,11 +147,12 @@ def last_revolution(theta_rad: np.ndarray) -> tuple[np.ndarray, bool]:
         return np.ones(th.size, dtype=bool), False
     u = np.unwrap(th)
     span = abs(u[-1] - u[0])
-    if span < 2 * math.pi:
+    window = 2 * math.pi * turns
+    if span < window:
         return np.ones(th.size, dtype=bool), False
     if u[-1] >= u[0]:
-        return u >= u[-1] - 2 * math.pi, True
-    return u <= u[-1] + 2 * math.pi, True
+        return u >= u[-1] - window, True
+    return u <= u[-1] + window, True
 
 
 def _revolution_s(t_s: np.ndarray, theta_rad: np.ndarray) -> float:
@@ -286,7 +291,7 @@ def analyze_trial(
     t_rel = t - t[0]
     tau_x = state["tau_x_nm"].to_numpy(dtype=float)
     tau_y = state["tau_y_nm"].to_numpy(dtype=float)
-    radius = np.hypot(lowpass(t, tau_x, filter_hz), lowpass(t, tau_y, filter_hz))
+    radius = np.hypot(causal_lowpass(t, tau_x, filter_hz), causal_lowpass(t, tau_y, filter_hz))
     n_norm = np.hypot(state["n1"].to_numpy(dtype=float), state["n2"].to_numpy(dtype=float))
     row["duration_s"] = float(t_rel[-1])
 
@@ -302,7 +307,7 @@ def analyze_trial(
     else:
         # The radius dips to zero twice a turn: staying below for less than half a turn proves little.
         half_turn_s = 0.5 * _revolution_s(t_rel, state["theta_rad"].to_numpy(dtype=float))
-        if row["held_s"] < half_turn_s:
+        if row["held_s"] < 0.9 * half_turn_s:  # a trial stopped half a turn after converging is fine
             held = row["held_s"]
             notes.append(f"below {threshold:.3g} N·m only for the last {held:.2f} s "
                          f"(< half a turn, {half_turn_s:.1f} s)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import butter, sosfiltfilt
+from scipy.signal import butter, sosfilt, sosfilt_zi, sosfiltfilt
 
 DEFAULT_FILTER_HZ = 2.0  # the torque loops run at 2ω^G/2π ≈ 0.16 Hz at 0.5 rad/s; sensor noise is white
 
@@ -33,3 +33,18 @@ def lowpass(t_s: np.ndarray, x: np.ndarray, cutoff_hz: float, order: int = 2) ->
     return sosfiltfilt(sos, x)
 
 
+
+
+def causal_lowpass(t_s: np.ndarray, x: np.ndarray, cutoff_hz: float | None, order: int = 2) -> np.ndarray:
+    """The runner's in-loop filter (runner/filters.py), offline: a causal Butterworth low-pass
+    started at steady state on the first sample. ``x`` unchanged when there is nothing to filter."""
+    x = np.asarray(x, dtype=float)
+    t = np.asarray(t_s, dtype=float)
+    if x.size < 2 or not cutoff_hz or cutoff_hz <= 0 or not np.isfinite(x).all():
+        return x
+    dt = float(np.median(np.diff(t)))
+    if not (dt > 0 and math.isfinite(dt)) or cutoff_hz >= 0.5 / dt:
+        return x
+    sos = butter(order, cutoff_hz, btype="low", fs=1.0 / dt, output="sos")
+    y, _ = sosfilt(sos, x, zi=sosfilt_zi(sos) * x[0])
+    return y

@@ -27,6 +27,7 @@ from analysis import (
     analyze_paths,
     analyze_trial,
     cases_table,
+    causal_lowpass,
     convergence_time,
     find_logs,
     format_range,
@@ -413,7 +414,9 @@ def test_the_filtered_radius_converges_where_sensor_noise_hides_it(tmp_path):
 def test_threshold_comes_from_the_protocol_unless_given(tmp_path):
     w = write_trial(tmp_path / "p.mcap", duration_s=30.0, torque_radius_nm=5e-3, extra_topics=False)
     log = load_log(w.path)
-    radius = np.hypot(w.state["tau_x_nm"], w.state["tau_y_nm"])
+    t = w.state["t_s"]
+    # the default radius: the runner's causal 2 Hz low-pass, offline
+    radius = np.hypot(causal_lowpass(t, w.state["tau_x_nm"], 2.0), causal_lowpass(t, w.state["tau_y_nm"], 2.0))
     res = analyze_trial(log)
     assert (res.row["threshold_nm"], res.row["threshold_source"]) == (5e-3, "protocol")
     assert res.row["convergence_time_s"] == convergence_time(w.state["t_s"], radius, 5e-3)
@@ -442,13 +445,13 @@ def test_settled_window_statistics_equal_numpys_on_the_same_slice(full_trial):
             assert (row[f"min_{var}"], row[f"max_{var}"]) == (x.min(), x.max())
 
 
-def test_end_values_are_medians_over_the_last_revolution(full_trial):
+def test_end_values_are_medians_over_the_last_half_revolution(full_trial):
     row = analyze_trial(load_log(full_trial.path)).row
     s = full_trial.state
-    last = s["theta_rad"] >= s["theta_rad"][-1] - 2 * math.pi
-    assert 600 < last.sum() < 650  # 2π s at 100 Hz
+    last = s["theta_rad"] >= s["theta_rad"][-1] - math.pi
+    assert 300 < last.sum() < 330  # half a turn: π s at 1 rad/s and 100 Hz
     t = s["t_s"]
-    radius = np.hypot(lowpass(t, s["tau_x_nm"], 2.0), lowpass(t, s["tau_y_nm"], 2.0))  # the default filter
+    radius = np.hypot(causal_lowpass(t, s["tau_x_nm"], 2.0), causal_lowpass(t, s["tau_y_nm"], 2.0))  # the default
     assert row["end_tau_xy_nm"] == pytest.approx(np.median(radius[last]))
     raw = analyze_trial(load_log(full_trial.path), filter_hz=0).row
     assert raw["end_tau_xy_nm"] == pytest.approx(np.median(np.hypot(s["tau_x_nm"], s["tau_y_nm"])[last]))
