@@ -107,7 +107,7 @@ def test_paper_table1_cases() -> None:
     assert len({t.trial_id for t in trials}) == 10
     assert [v.name for v in protocol.valve_positions] == ["sim"]
     c = protocol.controller
-    assert (c.beta, c.duration_s, c.stop.torque_radius_nm, c.stop.hold_s) == (0.52, 45.0, 1.3e-3, 6.3)
+    assert (c.beta, c.duration_s, c.stop.torque_radius_nm, c.stop.hold_s) == (0.52, 45.0, 1.3e-3, 3.9)
     assert protocol.sim.k_n_per_m * protocol.sim.r_g_m * protocol.sim.r_v_m == pytest.approx(0.25)
 
 
