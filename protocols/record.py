@@ -48,12 +48,23 @@ TRIAL_KEYS = (
 # Written when the trial ends (a second metadata record, so a truncated log still has "trial").
 META_OUTCOME = "outcome"
 OUTCOME_KEYS = ("status", "reason", "ticks", "duration_s", "overruns", "finished_utc")
+# Provenance the session runner adds to the "trial" record, beside TRIAL_KEYS ("" when unknown).
+RUN_KEYS = (
+    "hostname",  # the computer that ran the trial
+    "git_revision",  # of the source tree, "+dirty" when it had local changes; "" outside a git checkout
+    "session",  # the session directory's name
+    "attempt",  # 1 for the first run of the trial, 2 for its first re-run by `valve resume`, ...
+    "sensor",  # "sim", "netft-sim" (the simulated box on loopback) or "netft"
+    "arm_device",  # JSON: the arm driver's describe() (never credentials)
+    "sensor_device",  # JSON: the sensor's host, ports, calibration
+)
 
 # Event kinds on /events.
 EVENT_PHASE = "phase"
 EVENT_MESSAGE = "message"
 EVENT_PROMPT = "prompt"
 EVENT_SAFETY = "safety"
+EVENT_LOG = "log"  # a Python logging record (level, logger, message) raised during the trial
 
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}

@@ -26,9 +26,10 @@ def version() -> None:
     typer.echo(__version__)
 
 
-from runner import cli_analysis, cli_kortex, cli_netft, cli_run  # noqa: E402
+from runner import cli_analysis, cli_kortex, cli_netft, cli_run, cli_session  # noqa: E402
 
 cli_run.register(app)
+cli_session.register(app)
 cli_analysis.register(app)
 cli_netft.register(app)
 cli_kortex.register(app)

@@ -1,100 +1,183 @@
-"""`valve run`: run a protocol's trials, on simulated drivers (--sim) or the lab's hardware."""
+"""`valve run` and `valve plan`: a protocol's trial grid, planned and checked, then run into a session.
+
+    valve plan PROTOCOL [--set k=v ...] [--limit N]
+    valve run PROTOCOL --sim [--sensor sim|netft-sim] [--realtime] [--jobs N] [--yes] [--out DIR] ...
+    valve run PROTOCOL --robot HOST --sensor netft --netft-host HOST [--yes] [--out DIR] ...
+
+Nothing is touched before the protocol, the flags, the plan and the --out directory are all good: a bad
+value is reported with its file, key and reason, and no directory, log or device connection is made.
+`execute` is shared with `valve resume` (runner/cli_session.py).
+"""
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 import os
+import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import NoReturn
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.markup import escape
 from rich.table import Table
 
-from protocols.schema import ProtocolError, load_protocol
-from runner.session import SessionError, create_session, run_sim_session
+from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
+from runner.devices import RigError, RigSpec, open_rig, preflight
+from runner.interrupt import Interrupts
+from runner.journal import ANSWER, SESSION_STOPPED
+from runner.operator import PLAN, Answer, AutoOperator, TerminalOperator
+from runner.plan import SessionPlan, plan_session
+from runner.session import (
+    Session,
+    SessionError,
+    SessionObserver,
+    SessionOutcome,
+    SessionRunner,
+    check_new_dir,
+    create_session,
+)
 from runner.trial import FINISHED, TrialResult
 from runner.ui import console, error
+
+EXIT_INCOMPLETE, EXIT_BAD_INPUT = 1, 2
 
 
 def _default_jobs() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
 
-def run(
-    protocol_path: Path = typer.Argument(..., metavar="PROTOCOL", help="Protocol file (TOML)."),
-    out: Path = typer.Option(Path("runs/latest"), "--out", help="Session directory (new or empty)."),
-    sim: bool = typer.Option(False, "--sim", help="Run on the simulated drivers (the dry run)."),
-    realtime: bool = typer.Option(False, "--realtime", help="Run the loop on the wall clock, not simulated time."),
-    limit: int = typer.Option(0, "--limit", min=0, help="Only the first N trials (0 = all)."),
-    overrides: list[str] = typer.Option([], "--set", help="Override a protocol value: dotted.key=value."),
-    jobs: int = typer.Option(0, "--jobs", min=0, help="Simulated trials run in parallel (0 = one per core, ≤ 2)."),
-    yes: bool = typer.Option(False, "--yes", "-y", help="Answer yes to confirmations and operator prompts."),
-) -> None:
-    """Run every trial of PROTOCOL, one MCAP log per trial under --out."""
-    try:
-        protocol = load_protocol(protocol_path, overrides)
-    except ProtocolError as exc:
-        error(str(exc))
-        raise typer.Exit(2) from None
-    if not sim:
-        error(
-            "the hardware run needs the Kortex and Net F/T drivers wired into the session, "
-            "which is not available yet; use --sim for the dry run."
-        )
-        raise typer.Exit(2)
-    trials = protocol.trials()
-    if limit:
-        trials = trials[:limit]
-    try:
-        journal = create_session(out, protocol, driver="sim")
-    except (SessionError, OSError) as exc:
-        error(str(exc))
-        raise typer.Exit(2) from None
-    jobs = jobs or _default_jobs()
-    sim_total = len(trials) * protocol.controller.duration_s
-    console.print(
-        f"[bold]{protocol.name}[/]: {len(trials)} trials, {protocol.controller.rate_hz} Hz, "
-        f"≤ {protocol.controller.duration_s:g} s of correction each → {out}"
-        + ("" if realtime else f" (simulated clock, {jobs} process{'es' if jobs > 1 else ''})")
-    )
-    results: list[TrialResult] = []
-    wall0 = time.perf_counter()
-    with Progress(
-        TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
-        TimeElapsedColumn(), console=console, transient=False,
-    ) as progress:  # fmt: skip
-        task = progress.add_task("trials", total=len(trials))
+def fail(message: str, code: int = EXIT_BAD_INPUT) -> NoReturn:
+    error(escape(message))
+    raise typer.Exit(code)
 
-        def on_result(r: TrialResult) -> None:
-            results.append(r)
-            style = "green" if r.status == FINISHED else "red"
-            progress.update(task, advance=1, description=f"[{style}]{r.trial_id}[/] {r.status}")
 
+# Console logging ----------------------------------------------------------------------------------
+
+
+class _ConsoleLog(logging.Handler):
+    """Warnings and errors on the console, one line each, never a traceback (the trial log keeps them)."""
+
+    def emit(self, rec: logging.LogRecord) -> None:
         try:
-            ordered = run_sim_session(protocol, trials, out, journal, jobs=jobs, realtime=realtime, on_result=on_result)
-        except KeyboardInterrupt:
-            console.print("[yellow]interrupted:[/] the arm is stopped and every finished log is kept.")
-            raise typer.Exit(130) from None
-    wall = time.perf_counter() - wall0
-    _print_summary(ordered)
-    simulated = sum(r.duration_s for r in ordered)
-    if not realtime and wall > 0:
-        console.print(
-            f"simulated {simulated:.0f} s in {wall:.1f} s of wall time: "
-            f"[bold]{simulated / wall:.0f}×[/] real time ({sim_total:.0f} s of correction budget)"
-        )
-    bad = [r for r in ordered if r.status != FINISHED]
-    if bad:
-        console.print(f"[red]{len(bad)} trial(s) did not finish[/]: " + ", ".join(r.trial_id for r in bad))
-        raise typer.Exit(1)
+            style = "red" if rec.levelno >= logging.ERROR else "yellow"
+            text = escape(rec.getMessage())
+            console.print(f"[{style}]{rec.levelname.lower()}:[/] {text}", soft_wrap=True, highlight=False)
+        except Exception:
+            self.handleError(rec)
+
+
+@contextlib.contextmanager
+def console_logging() -> Iterator[None]:
+    """INFO and up reach the trial logs (/events); WARNING and up are also shown."""
+    root = logging.getLogger()
+    handler = _ConsoleLog(logging.WARNING)
+    level = root.level
+    root.addHandler(handler)
+    root.setLevel(min(level, logging.INFO) if level else logging.INFO)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+
+
+# Checks before anything starts --------------------------------------------------------------------
+
+
+def load_checked(protocol_path: Path, overrides: list[str]) -> Protocol:
+    try:
+        return load_protocol(protocol_path, overrides)
+    except ProtocolError as exc:
+        fail(str(exc))
+
+
+def rig_spec(
+    sim: bool,
+    robot: str | None,
+    sensor: str | None,
+    realtime: bool,
+    netft_host: str | None,
+    netft_port: int,
+    netft_http_port: int,
+) -> RigSpec:
+    if sim == bool(robot):
+        fail("choose the devices: --sim for the dry run, or --robot HOST for the hardware" if not sim
+             else "--sim and --robot exclude each other: the dry run touches no hardware")  # fmt: skip
+    driver = "sim" if sim else "hardware"
+    spec = RigSpec(
+        driver=driver,
+        sensor=sensor or ("sim" if sim else "netft"),
+        realtime=realtime,
+        robot_host=robot or "",
+        netft_host=netft_host or "",
+        netft_port=netft_port,
+        netft_http_port=netft_http_port,
+    )
+    checked_preflight(spec)
+    return spec
+
+
+def checked_preflight(spec: RigSpec) -> None:
+    """The rig's flags, and for the hardware the Kortex API wheel and credentials, before anything else."""
+    try:
+        preflight(spec)
+    except RigError as exc:
+        fail(str(exc))
+    except ImportError as exc:  # drivers.kortex.KortexApiMissingError: its message has the install steps
+        fail(str(exc))
+    except Exception as exc:  # e.g. KortexCredentialsError: says where credentials are looked for
+        fail(f"{type(exc).__name__}: {exc}")
+
+
+def checked_plan(protocol: Protocol, trials: list[Trial], spec: RigSpec) -> SessionPlan:
+    plan = plan_session(protocol, trials, hardware=spec.driver == "hardware")
+    render_plan(plan, spec)
+    if not plan.ok:
+        for e in plan.errors():
+            error(escape(f"{protocol.source}: {e}"))
+        fail("the plan has problems: nothing was started (fix the protocol or its --set overrides)")
+    return plan
+
+
+# Rendering ----------------------------------------------------------------------------------------
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min" if seconds >= 90 else f"{seconds:.0f} s"
+
+
+def render_plan(plan: SessionPlan, spec: RigSpec | None = None) -> None:
+    p = plan.protocol
+    table = Table(title=f"Plan: {escape(p.name)} ({len(plan.trials)} trials)", show_lines=False)
+    for col in ("#", "trial", "valve", "tilt x / y (°)", "correction (°)", "est. (s)", "checks"):
+        table.add_column(col, justify="right" if col in ("#", "correction (°)", "est. (s)") else "left")
+    for i, t in enumerate(plan.trials, 1):
+        c = t.trial.case
+        checks = "[green]ok[/]" if t.ok and not t.warnings else ""
+        checks += "; ".join(f"[red]{escape(e)}[/]" for e in t.errors)
+        checks += ("; " if t.errors and t.warnings else "") + "; ".join(f"[yellow]{escape(w)}[/]" for w in t.warnings)
+        table.add_row(str(i), t.trial.trial_id, t.trial.valve.name, f"{c.tilt_x0_deg:+g} / {c.tilt_y0_deg:+g}",
+                      f"{t.misalignment_deg:.1f}", f"{t.duration_s:.0f}", checks)  # fmt: skip
+    console.print(table)
+    where = "" if spec is None else f" on {spec.kind}" + (" (simulated clock)" if not spec.wall_clock else "")
+    console.print(
+        f"≈ {_minutes(plan.duration_s)} of trial time{where}: moves at ≤ "
+        f"{min(p.arm.max_joint_speed_rad_s, p.safety.max_joint_speed_rad_s):g} rad/s, ≤ {p.controller.duration_s:g} s "
+        f"of correction each; {plan.valve_changes()} valve-position prompt(s); safety.on_trip = {p.safety.on_trip}"
+    )
 
 
 def _fmt(v: float | None, spec: str) -> str:
     return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
-def _print_summary(results: list[TrialResult]) -> None:
+def print_summary(results: list[TrialResult]) -> None:
+    if not results:
+        return
     table = Table(title="Trials", show_lines=False)
     for col in ("trial", "status", "final ‖n‖", "tilt x (°)", "tilt y (°)", "‖τxy‖ (N·m)", "converged (s)", "note"):
         table.add_column(col, justify="left" if col in ("trial", "status", "note") else "right")
@@ -107,10 +190,196 @@ def _print_summary(results: list[TrialResult]) -> None:
             _fmt(r.final_tilt_y_deg, "+.3f"),
             _fmt(r.final_tau_radius_nm, ".2e"),
             _fmt(r.convergence_time_s, ".1f"),
-            r.reason,
+            escape(r.reason),
         )
     console.print(table)
 
 
+def _observer(total: int) -> SessionObserver:
+    count = [0]
+
+    def started(trial: Trial, attempt: int) -> None:
+        count[0] += 1
+        again = f", attempt {attempt}" if attempt > 1 else ""
+        console.print(f"[bold]▶ {trial.trial_id}[/] ({count[0]}/{total}{again})", highlight=False)
+
+    def finished(r: TrialResult) -> None:
+        style = "green" if r.status == FINISHED else "red"
+        note = f": {escape(r.reason)}" if r.reason else ""
+        console.print(f"  [{style}]{r.trial_id} {r.status}[/]{note} ({r.duration_s:.1f} s, {r.wall_s:.1f} s wall)",
+                      highlight=False, soft_wrap=True)  # fmt: skip
+
+    return SessionObserver(started, finished, lambda text: console.print(f"[yellow]{escape(text)}[/]"))
+
+
+# Prompts ------------------------------------------------------------------------------------------
+
+
+def read_line(prompt: str) -> str:
+    """One line from the terminal (a plain input(): works over SSH, through tmux, from a pipe)."""
+    line = console.input(prompt, markup=False)
+    if not sys.stdin.isatty():  # nothing echoed the answer: show it, so the transcript reads right
+        console.print(line, markup=False, highlight=False)
+    return line
+
+
+def confirm_plan(text: str, yes: bool) -> Answer:
+    """Before the session exists: a "no", the end of input or Ctrl-C leaves nothing behind."""
+    if yes:
+        return Answer(True, "yes (--yes)")
+    try:
+        return TerminalOperator(None, read_line).ask("", PLAN, text)
+    except KeyboardInterrupt:
+        return Answer(False, "interrupted")
+
+
+# Running ------------------------------------------------------------------------------------------
+
+
+def execute(
+    session: Session,
+    protocol: Protocol,
+    trials: list[Trial],
+    spec: RigSpec,
+    irq: Interrupts,
+    *,
+    yes: bool,
+    jobs: int,
+    command: str,
+    plan_text: str,
+    plan_answer: Answer,
+) -> int:
+    """Run `trials` of an open session on its rig; returns the exit code. Never raises on an interrupt."""
+    journal = session.journal
+    journal.append("", ANSWER, plan_text, kind=PLAN, answer=plan_answer.note, yes=True)
+    # --yes answers the dry run's prompts; on the hardware a person must answer them (a valve to move, a grasp
+    # to look at), so there --yes only skips the plan confirmation.
+    auto = yes and spec.driver == "sim"
+    operator = AutoOperator(journal) if auto else TerminalOperator(journal, read_line, irq)
+    wall0 = time.perf_counter()
+    try:
+        with contextlib.ExitStack() as stack:
+            try:
+                rig = stack.enter_context(open_rig(spec, protocol))
+            except Exception as exc:  # nothing ran: the box or the arm did not answer, or refused
+                journal.append("", SESSION_STOPPED, f"devices: {type(exc).__name__}: {exc}")
+                error(escape(f"could not open the devices ({spec.kind}): {exc}"))
+                return EXIT_INCOMPLETE
+            runner = SessionRunner(
+                session, protocol, rig, operator, stop=irq, jobs=jobs, observer=_observer(len(trials))
+            )
+            outcome = runner.run(trials, command=command)
+    except KeyboardInterrupt:  # a second signal, or one while the devices connected or closed
+        if journal.entries()[-1].get("state") != SESSION_STOPPED:
+            journal.append("", SESSION_STOPPED, irq.reason() or "interrupted", interrupted=True)
+        console.print(
+            f"[red]stopped at once[/] ({irq.name or 'interrupt'}): the arm was stopped and a trial in progress is "
+            f"marked failed. `valve resume {session.directory}` runs what is left.",
+            soft_wrap=True,
+        )
+        return irq.exit_code
+    return _report(session, trials, outcome, irq, time.perf_counter() - wall0)
+
+
+def _report(session: Session, trials: list[Trial], outcome: SessionOutcome, irq: Interrupts, wall_s: float) -> int:
+    print_summary(outcome.results)
+    done = sum(r.status == FINISHED for r in outcome.results)
+    console.print(f"{done} of {len(trials)} trial(s) finished in {wall_s:.1f} s → {session.directory}")
+    resume = f"`valve resume {session.directory}`"
+    if outcome.interrupted:
+        console.print(
+            f"[yellow]interrupted ({irq.name}):[/] the trial in progress was ended safely (arm stopped, log finished); "
+            f"{resume} runs what is left.",
+            soft_wrap=True,
+        )
+        return irq.exit_code
+    if outcome.stopped:
+        console.print(f"[yellow]stopped:[/] {escape(outcome.stopped)}. {resume} continues.", soft_wrap=True)
+    bad = [r for r in outcome.results if r.status != FINISHED]
+    if bad:
+        console.print(f"[red]{len(bad)} trial(s) did not finish[/]: " + ", ".join(r.trial_id for r in bad))
+    return EXIT_INCOMPLETE if bad or outcome.stopped else 0
+
+
+def plan_prompt(n: int, spec: RigSpec, out: Path) -> str:
+    what = (
+        "the simulated rig" if spec.driver == "sim" else f"the Gen3 at {spec.robot_host}, Net F/T at {spec.netft_host}"
+    )
+    return f"Run {n} trial(s) on {what} into {out}?"
+
+
+# Commands -----------------------------------------------------------------------------------------
+
+_PROTOCOL = typer.Argument(..., metavar="PROTOCOL", help="Protocol file (TOML).")
+_SET = typer.Option([], "--set", help="Override a protocol value: dotted.key=value (recorded in the session).")
+_LIMIT = typer.Option(0, "--limit", min=0, help="Only the first N trials (0 = all).")
+
+
+def run(
+    protocol_path: Path = _PROTOCOL,
+    out: Path | None = typer.Option(None, "--out", help="Session directory, new or empty (default: runs/NAME-UTC)."),
+    sim: bool = typer.Option(False, "--sim", help="Run on the simulated drivers (the dry run)."),
+    robot: str | None = typer.Option(None, "--robot", metavar="HOST", help="Run on the Kinova Gen3 at HOST."),
+    sensor: str | None = typer.Option(None, "--sensor", help="sim | netft-sim (simulated box, real reader) | netft."),
+    netft_host: str | None = typer.Option(None, "--netft-host", metavar="HOST", help="The Net F/T box's address."),
+    netft_port: int = typer.Option(49152, "--netft-port", help="The box's RDT (UDP) port."),
+    netft_http_port: int = typer.Option(80, "--netft-http-port", help="The box's HTTP port (netftapi2.xml)."),
+    realtime: bool = typer.Option(False, "--realtime", help="Run the dry run on the wall clock, not simulated time."),
+    limit: int = _LIMIT,
+    overrides: list[str] = _SET,
+    jobs: int = typer.Option(
+        0, "--jobs", min=0, help="Unattended dry run: trials in parallel (0 = one per core, ≤ 2)."
+    ),
+    yes: bool = typer.Option(
+        False, "--yes", "-y", help="Skip the confirmation; answer the dry run's operator prompts."
+    ),
+) -> None:
+    """Run every trial of PROTOCOL into a session directory: one MCAP log per trial and a journal."""
+    with console_logging():
+        protocol = load_checked(protocol_path, overrides)
+        spec = rig_spec(sim, robot, sensor, realtime, netft_host, netft_port, netft_http_port)
+        trials = protocol.trials()[:limit] if limit else protocol.trials()
+        out = out or Path("runs") / f"{protocol.name}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
+        try:
+            check_new_dir(out)
+        except SessionError as exc:
+            fail(str(exc))
+        checked_plan(protocol, trials, spec)
+        text = plan_prompt(len(trials), spec, out)
+        answer = confirm_plan(text, yes)
+        if not answer.yes:
+            fail(f"not confirmed ({answer.note}): nothing was started", EXIT_INCOMPLETE)
+        with Interrupts() as irq:
+            try:
+                session = create_session(out, protocol, trials, spec, limit=limit)
+            except (SessionError, OSError) as exc:
+                fail(str(exc))
+            try:
+                code = execute(session, protocol, trials, spec, irq, yes=yes, jobs=jobs or _default_jobs(),
+                               command="run", plan_text=text, plan_answer=answer)  # fmt: skip
+            finally:
+                session.close()
+    raise typer.Exit(code)
+
+
+def plan(
+    protocol_path: Path = _PROTOCOL,
+    overrides: list[str] = _SET,
+    limit: int = _LIMIT,
+    hardware: bool = typer.Option(False, "--hardware", help="Plan as the real arm runs: each trial from the last."),
+) -> None:
+    """Expand PROTOCOL's grid, check every trial's poses (reach, joint limits, safety envelope), estimate the time."""
+    protocol = load_checked(protocol_path, overrides)
+    trials = protocol.trials()[:limit] if limit else protocol.trials()
+    spec = RigSpec(driver="hardware", sensor="netft") if hardware else None
+    sp = plan_session(protocol, trials, hardware=hardware)
+    render_plan(sp, spec)
+    if not sp.ok:
+        for e in sp.errors():
+            error(escape(f"{protocol.source}: {e}"))
+        raise typer.Exit(EXIT_BAD_INPUT)
+
+
 def register(app: typer.Typer) -> None:
     app.command(name="run")(run)
+    app.command(name="plan")(plan)

@@ -1,7 +1,14 @@
 """Host-side safety checks, evaluated every tick before a command is sent.
 
 Each check returns a reason string when it trips; the trial then stops the arm, ends as aborted
-with that reason, and the session decides whether to pause for the operator.
+with that reason, and the session pauses for the operator or moves on (protocol safety.on_trip).
+
+The checks, and where the trial runs them each tick:
+- sense: arm fault or non-finite joints (`check_arm`), sensor health (stale, device error, no sample)
+  and max |τ| on any axis of the valve frame (`check_sensor`), a streak of loop overruns (`check_timing`);
+- correct: the gripper axis's angle from where the correction started (`check_correction`);
+- before every command is sent: the joint speed (`check_command`) and where the command leads, inside the
+  joint limits less a margin (`check_position`).
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers import kinematics as kin
 from drivers.base import JointState, SensorHealth
 
 
@@ -20,6 +28,7 @@ class SafetyLimits:
     max_correction_deg: float
     max_joint_speed_rad_s: float
     max_overrun_streak: int
+    joint_margin_rad: float = 0.0  # commanded positions stay this far inside the joint limits
 
 
 class SafetyMonitor:
@@ -35,9 +44,10 @@ class SafetyMonitor:
         if not health.ok:
             return f"wrench sensor: {health.reason}"
         if torque_in_valve_nm is not None:
-            peak = max(map(abs, torque_in_valve_nm.tolist()))
-            if not math.isfinite(peak):
+            values = [abs(v) for v in torque_in_valve_nm.tolist()]
+            if not all(map(math.isfinite, values)):  # max() would skip a NaN that is not first
                 return "wrench sensor: non-finite torque"
+            peak = max(values)
             if peak > self.limits.max_torque_nm:
                 return f"torque {peak:.3f} N·m exceeds max_torque_nm {self.limits.max_torque_nm:.3f}"
         return None
@@ -60,15 +70,22 @@ class SafetyMonitor:
 
     def check_command(self, qd_rad_s: np.ndarray) -> str | None:
         speeds = [abs(v) for v in qd_rad_s.tolist()]
-        peak = max(speeds)
-        if not math.isfinite(peak):
+        if not all(map(math.isfinite, speeds)):
             return "non-finite joint speed command"
+        peak = max(speeds)
         if peak > self.limits.max_joint_speed_rad_s:
             j = speeds.index(peak)
             return (
                 f"joint {j + 1} speed {math.degrees(peak):.1f}°/s exceeds max_joint_speed_rad_s "
                 f"({math.degrees(self.limits.max_joint_speed_rad_s):.1f}°/s)"
             )
+        return None
+
+    def check_position(self, q_rad: np.ndarray) -> str | None:
+        try:
+            kin.check_joint_limits(q_rad, margin_rad=self.limits.joint_margin_rad)
+        except ValueError as exc:
+            return f"commanded {exc}"
         return None
 
     def check_timing(self, overrun_streak: int) -> str | None:

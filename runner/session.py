@@ -1,165 +1,717 @@
-"""A session: one run of a protocol into one directory.
+"""A session: one run of a protocol into one directory, resumable after a crash, a Ctrl-C or a trip.
 
-Layout of DIR:
-  session.json     what was run: protocol name, hash, driver, overrides, software version
+Layout of DIR (docs/runner.md has the formats):
+  session.json     what was run: protocol name, path, hash and overrides, the rig (driver, sensor, hosts),
+                   the planned trial ids, software version, git revision, host; written once, atomically
   protocol.json    the resolved protocol (every default filled in), exactly what the hash covers
-  journal.jsonl    append-only, fsynced: one line per trial state change (planned/started/finished/...)
-  <trial_id>.mcap  one log per trial (written as .mcap.part, renamed when the trial ends)
+  journal.jsonl    append-only, fsynced: trial states (planned/started/finished/aborted/failed, with a
+                   reason), operator prompts and answers, files moved aside, the session starting/stopping
+  session.lock     flock'ed by the process running the session (`valve status` shows it; a killed
+                   process releases it)
+  <trial_id>.mcap  one log per trial, written as .mcap.part and renamed when the trial ends; a stale log
+                   of an earlier attempt is renamed <trial_id>.attemptN.mcap[.part] before a re-run, never
+                   deleted
+
+`SessionRunner` runs trials one at a time in this process (any rig, prompts on the terminal, signals
+handled by runner.interrupt), or, for an unattended dry run on the simulated clock, `jobs` at a time in
+worker processes that ignore SIGINT/SIGTERM and poll a shared stop event.
 """
 
 from __future__ import annotations
 
+import fcntl
+import functools
 import json
+import multiprocessing as mp
 import os
-import time
+import socket
+import subprocess
+from collections import deque
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
+
+from mcap.reader import make_reader
 
 from drivers.clock import MonotonicClock, SimClock
 from protocols import record
-from protocols.schema import Protocol, Trial
+from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
 from runner import __version__
-from runner.devices import build_sim
+from runner.devices import Rig, RigNotReady, RigSpec, SimRig, TrialDevices, build_sim
+from runner.interrupt import NoInterrupts, ignore_in_worker
+from runner.journal import (
+    FAILED,
+    FINISHED,
+    MOVED_ASIDE,
+    PLANNED,
+    SESSION_STARTED,
+    SESSION_STOPPED,
+    STARTED,
+    Journal,
+    TrialState,
+    trial_states,
+    utc_now,
+)
 from runner.log import TrialLog
-from runner.trial import FAILED, TrialResult, TrialSetup, run_trial, sensor_mount, valve_transform
+from runner.operator import GRASP, SAFETY_PAUSE, VALVE_POSITION, Answer, AutoOperator, Operator
+from runner.trial import TrialResult, TrialSetup, run_trial, sensor_mount, valve_transform
 
 SESSION_FILE = "session.json"
 PROTOCOL_FILE = "protocol.json"
 JOURNAL_FILE = "journal.jsonl"
+LOCK_FILE = "session.lock"
+SESSION_FORMAT = 1  # of session.json; a reader refuses a format it does not know
+
+__all__ = ["Journal", "Session", "SessionError", "SessionRunner", "create_session", "open_session", "run_sim_trial"]
 
 
 class SessionError(RuntimeError):
     """The session directory cannot be used as asked (the message says why and what to do)."""
 
 
-def _utc() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+# Provenance ---------------------------------------------------------------------------------------
 
 
-class Journal:
-    """Append-only JSON lines, each fsynced before the call returns: a crash loses nothing written."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-
-    def append(self, trial_id: str, state: str, reason: str = "", **extra: object) -> None:
-        line = json.dumps({"utc": _utc(), "trial_id": trial_id, "state": state, "reason": reason, **extra})
-        with open(self.path, "a", encoding="utf-8") as f:
-            f.write(line + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-
-    def entries(self) -> list[dict]:
-        if not self.path.exists():
-            return []
-        out = []
-        for line in self.path.read_text(encoding="utf-8").splitlines():
-            if line.strip():
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:  # a torn last line from a crash: everything before it holds
-                    continue
-        return out
+@functools.cache
+def git_revision() -> str:
+    """HEAD of the source tree this code runs from, "+dirty" with local changes; "" outside a checkout."""
+    root = Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        return ""
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5, check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return head + ("+dirty" if dirty else "")
 
 
-def create_session(out_dir: Path, protocol: Protocol, *, driver: str) -> Journal:
-    out_dir = Path(out_dir)
-    if (out_dir / SESSION_FILE).exists():
-        raise SessionError(f"{out_dir} already holds a session: choose a new --out directory")
-    if out_dir.exists() and any(out_dir.iterdir()):
-        raise SessionError(f"{out_dir} is not empty: choose a new or empty --out directory")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / PROTOCOL_FILE).write_text(protocol.to_json() + "\n", encoding="utf-8")
-    meta = {
-        "protocol": protocol.name,
-        "protocol_source": protocol.source,
-        "protocol_sha256": protocol.sha256(),
-        "overrides": list(protocol.overrides),
-        "driver": driver,
-        "software_version": __version__,
-        "log_schema_version": record.LOG_SCHEMA_VERSION,
-        "created_utc": _utc(),
-    }
-    (out_dir / SESSION_FILE).write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
-    return Journal(out_dir / JOURNAL_FILE)
+def provenance() -> dict[str, str]:
+    return {"hostname": socket.gethostname(), "git_revision": git_revision(), "software_version": __version__}
 
 
-def trial_meta(protocol: Protocol, trial: Trial, driver: str) -> dict[str, object]:
+def trial_meta(protocol: Protocol, trial: Trial, driver: str, **extra: object) -> dict[str, object]:
+    """The log's "trial" metadata: record.TRIAL_KEYS, plus record.RUN_KEYS when a session runs it."""
     return {
         **trial.meta(),
         "driver": driver,
         "rate_hz": protocol.controller.rate_hz,
         "software_version": __version__,
         "log_schema_version": record.LOG_SCHEMA_VERSION,
-        "started_utc": _utc(),
+        "started_utc": utc_now(),
+        **extra,
     }
 
 
-def run_sim_trial(protocol: Protocol, trial: Trial, out_dir: str, realtime: bool = False) -> TrialResult:
-    """One trial on the simulated drivers (a process-pool worker in the dry run)."""
-    clock = MonotonicClock() if realtime else SimClock()
-    devices = build_sim(protocol, trial, clock)
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    path = Path(out_dir) / f"{trial.trial_id}.mcap"
-    with TrialLog(
-        path,
-        trial_meta=trial_meta(protocol, trial, "sim"),
-        protocol_json=protocol.to_json(),
-        protocol_sha256=protocol.sha256(),
-    ) as log:
+# Files --------------------------------------------------------------------------------------------
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Whole or not at all: a crash never leaves a half-written session.json."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class SessionLock:
+    """An exclusive flock on DIR/session.lock while a process runs the session (released when it dies)."""
+
+    def __init__(self, directory: Path) -> None:
+        self.path = Path(directory) / LOCK_FILE
+        self._fd: int | None = None
+
+    def acquire(self) -> SessionLock:
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            pid = holder(self.path.parent)
+            raise SessionError(
+                f"{self.path.parent} is in use by another valve process"
+                + (f" (pid {pid})" if pid else "")
+                + ": wait for it to end, or stop it first"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        # Close, not LOCK_UN: pool workers forked from this process share the lock until they are gone.
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def holder(directory: Path) -> int | None:
+    """The pid running the session in `directory`, or None when nobody holds its lock."""
+    path = Path(directory) / LOCK_FILE
+    if not path.exists():
+        return None
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        text = path.read_text(encoding="utf-8").strip()
+        return int(text) if text.isdigit() else -1
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+# Sessions -----------------------------------------------------------------------------------------
+
+
+@dataclass
+class Session:
+    directory: Path
+    meta: dict[str, Any]
+    journal: Journal
+    lock: SessionLock | None = None
+
+    @property
+    def name(self) -> str:
+        return self.directory.resolve().name
+
+    @property
+    def trial_ids(self) -> list[str]:
+        return list(self.meta.get("trials", []))
+
+    @property
+    def spec(self) -> RigSpec:
+        return RigSpec.from_json(self.meta.get("rig", {"driver": self.meta.get("driver", "sim")}))
+
+    def states(self) -> dict[str, TrialState]:
+        found = trial_states(self.journal.entries())
+        return {tid: found.get(tid, TrialState(tid)) for tid in self.trial_ids}
+
+    def close(self) -> None:
+        if self.lock is not None:
+            self.lock.release()
+
+
+def check_new_dir(out_dir: Path) -> None:
+    """Refuse an --out that would mix two runs, before anything is asked or touched."""
+    out_dir = Path(out_dir)
+    if (out_dir / SESSION_FILE).exists():
+        raise SessionError(
+            f"{out_dir} already holds a session: `valve resume {out_dir}`, or choose a new --out directory"
+        )
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+        raise SessionError(f"{out_dir} is not empty: choose a new or empty --out directory")
+
+
+def create_session(out_dir: Path, protocol: Protocol, trials: list[Trial], spec: RigSpec, *, limit: int = 0) -> Session:
+    """Make DIR, lock it, write protocol.json and session.json, and journal every trial as planned."""
+    out_dir = Path(out_dir)
+    check_new_dir(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    lock = SessionLock(out_dir).acquire()
+    try:
+        _write_atomic(out_dir / PROTOCOL_FILE, protocol.to_json() + "\n")
+        meta = {
+            "format": SESSION_FORMAT,
+            "protocol": protocol.name,
+            "protocol_source": protocol.source,
+            "protocol_path": str(Path(protocol.source).resolve()),
+            "protocol_sha256": protocol.sha256(),
+            "overrides": list(protocol.overrides),
+            "driver": spec.driver,
+            "sensor": spec.sensor,
+            "rig": spec.to_json(),
+            "limit": limit,
+            "trials": [t.trial_id for t in trials],
+            "log_schema_version": record.LOG_SCHEMA_VERSION,
+            "created_utc": utc_now(),
+            **provenance(),
+        }
+        _write_atomic(out_dir / SESSION_FILE, json.dumps(meta, indent=2) + "\n")
+        journal = Journal(out_dir / JOURNAL_FILE)
+        for t in trials:
+            journal.append(t.trial_id, PLANNED, valve=t.valve.name, case=t.case.name)
+    except BaseException:
+        lock.release()
+        raise
+    return Session(out_dir, meta, journal, lock)
+
+
+def read_session(directory: Path) -> Session:
+    """session.json and the journal, checked, without locking (for `valve status`)."""
+    directory = Path(directory)
+    path = directory / SESSION_FILE
+    if not path.is_file():
+        raise SessionError(f"{directory} is not a session directory (no {SESSION_FILE}); `valve run` makes one")
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SessionError(f"{path}: unreadable: {exc}") from None
+    fmt = meta.get("format", SESSION_FORMAT)  # sessions from before the format key are format 1
+    if fmt != SESSION_FORMAT:
+        raise SessionError(f"{path}: session format {fmt!r} is not one this release reads ({SESSION_FORMAT}); "
+                           "use the valve release that made it")  # fmt: skip
+    version = str(meta.get("log_schema_version", ""))
+    majors = getattr(record, "SUPPORTED_LOG_SCHEMA_MAJORS", (record.LOG_SCHEMA_VERSION.split(".")[0],))
+    if version.split(".")[0] not in majors:
+        raise SessionError(f"{path}: log schema version {version or '(none)'} is not one this release writes "
+                           f"({record.LOG_SCHEMA_VERSION}): resuming would mix formats in one session")  # fmt: skip
+    if "trials" not in meta:  # an older session: the plan is in the journal
+        meta["trials"] = list(dict.fromkeys(
+            e["trial_id"] for e in Journal(directory / JOURNAL_FILE).entries() if e.get("state") == PLANNED
+        ))  # fmt: skip
+    return Session(directory, meta, Journal(directory / JOURNAL_FILE))
+
+
+def open_session(directory: Path) -> Session:
+    """`read_session`, locked for running."""
+    session = read_session(directory)
+    session.lock = SessionLock(session.directory).acquire()
+    return session
+
+
+def session_protocol(session: Session, protocol_path: Path | None = None) -> Protocol:
+    """The session's protocol, loaded again with its overrides; refused if it is not the same experiment."""
+    path = Path(protocol_path) if protocol_path is not None else Path(session.meta["protocol_path"])
+    if not path.is_file():
+        raise SessionError(f"{path}: the session's protocol file is gone; give its new place with --protocol PATH")
+    protocol = load_protocol(path, session.meta.get("overrides", []))  # ProtocolError names file and key
+    want, got = session.meta["protocol_sha256"], protocol.sha256()
+    if got != want:
+        raise SessionError(
+            f"{path} with overrides {session.meta.get('overrides', [])} is not the protocol this session ran "
+            f"(sha256 {got[:12]}… ≠ {want[:12]}…): it changed since. A resumed session must run the same "
+            "experiment; start a new session with `valve run`"
+        )
+    return protocol
+
+
+def resume_spec(session: Session, given: dict[str, Any]) -> RigSpec:
+    """The recorded rig, with the addresses given now; a different driver or sensor is refused."""
+    recorded = session.spec
+    values = recorded.to_json()
+    for key in ("driver", "sensor"):
+        if given.get(key) not in (None, values[key]):
+            raise SessionError(
+                f"{session.directory} ran on {recorded.kind} (driver/sensor); resume it on the same, "
+                f"not {given.get('driver', recorded.driver)}/{given.get('sensor', recorded.sensor)}"
+            )
+    values.update({k: v for k, v in given.items() if v is not None and k not in ("driver", "sensor")})
+    return RigSpec.from_json(values)
+
+
+def log_outcome(path: Path) -> tuple[dict[str, str], dict[str, str], dict[str, str]]:
+    """(trial, protocol, outcome) metadata of a finished log."""
+    with open(path, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    return meta.get(record.META_TRIAL, {}), meta.get(record.META_PROTOCOL, {}), meta.get(record.META_OUTCOME, {})
+
+
+def reconcile(session: Session) -> list[str]:
+    """Trials the journal left "started" whose log did finish (killed between the rename and the journal
+    line): journal them as finished, so a resume does not run them twice."""
+    found = []
+    sha = session.meta["protocol_sha256"]
+    for tid, st in session.states().items():
+        path = session.directory / f"{tid}.mcap"
+        if st.state != STARTED or not path.is_file():
+            continue
+        try:
+            trial, proto, outcome = log_outcome(path)
+        except Exception:
+            continue  # unreadable: it is moved aside and the trial runs again
+        if trial.get("trial_id") == tid and proto.get("sha256") == sha and outcome.get("status") == FINISHED:
+            session.journal.append(tid, FINISHED, outcome.get("reason", ""), path=path.name, reconciled=True)
+            found.append(tid)
+    return found
+
+
+def pending_trials(session: Session, protocol: Protocol) -> list[Trial]:
+    """The planned trials that did not finish, in plan order."""
+    by_id = {t.trial_id: t for t in protocol.trials()}
+    states = session.states()
+    missing = [tid for tid in session.trial_ids if tid not in by_id]
+    if missing:
+        raise SessionError(f"{session.directory}: planned trials {missing} are not in the protocol")
+    return [by_id[tid] for tid in session.trial_ids if not states[tid].done]
+
+
+def move_aside(directory: Path, trial_id: str) -> list[tuple[str, str]]:
+    """Rename an earlier attempt's log out of the way (`<id>.attemptN.mcap[.part]`); never delete it."""
+    moved = []
+    for suffix in (".mcap.part", ".mcap"):
+        src = directory / f"{trial_id}{suffix}"
+        if not src.exists():
+            continue
+        n = 1
+        while any((directory / f"{trial_id}.attempt{n}{s}").exists() for s in (".mcap", ".mcap.part")):
+            n += 1
+        dst = directory / f"{trial_id}.attempt{n}{suffix}"
+        os.rename(src, dst)  # the session lock keeps anyone else from taking dst meanwhile
+        moved.append((src.name, dst.name))
+    if moved:
+        _fsync_dir(directory)
+    return moved
+
+
+# Running trials -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrialJob:
+    """Everything one trial needs; picklable, so a pool worker can run it."""
+
+    protocol: Protocol
+    trial: Trial
+    out_dir: str
+    meta: dict[str, object]
+    preamble: tuple[tuple[str, str], ...] = ()
+    journal_path: str = ""
+
+
+def execute_trial(
+    job: TrialJob,
+    devices: TrialDevices,
+    *,
+    stop_requested: Callable[[], bool],
+    stop_reason: Callable[[], str] | None,
+    confirm: Callable[[str], Any] | None,
+) -> TrialResult:
+    """One trial into its log; run_trial stops the arm on every way out and re-raises what it cannot handle."""
+    p, t = job.protocol, job.trial
+    path = Path(job.out_dir) / f"{t.trial_id}.mcap"
+    with TrialLog(path, trial_meta=job.meta, protocol_json=p.to_json(), protocol_sha256=p.sha256()) as log:
         setup = TrialSetup(
-            protocol, trial, devices.arm, devices.sensor, clock, log,
-            valve_transform(trial.valve.position_m, trial.valve.rpy_deg), sensor_mount(protocol),
+            p, t, devices.arm, devices.sensor, devices.clock, log,
+            valve_transform(t.valve.position_m, t.valve.rpy_deg), sensor_mount(p),
+            stop_requested=stop_requested, stop_reason=stop_reason, confirm=confirm,
+            on_tick=devices.on_tick, preamble=job.preamble,
         )  # fmt: skip
         return run_trial(setup)
 
 
-def run_sim_session(
-    protocol: Protocol,
-    trials: Iterable[Trial],
-    out_dir: Path,
-    journal: Journal,
-    *,
-    jobs: int = 1,
-    realtime: bool = False,
-    on_result: Callable[[TrialResult], None] = lambda r: None,
-) -> list[TrialResult]:
-    """Run trials on simulated drivers, `jobs` at a time (each trial is independent and seeded)."""
-    trials = list(trials)
-    for t in trials:
-        journal.append(t.trial_id, "planned")
-    results: list[TrialResult] = []
+def run_sim_trial(protocol: Protocol, trial: Trial, out_dir: str, realtime: bool = False) -> TrialResult:
+    """One trial on the simulated drivers, outside any session (no prompts, nothing journaled)."""
+    clock = MonotonicClock() if realtime else SimClock()
+    d = build_sim(protocol, trial, clock)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    job = TrialJob(protocol, trial, str(out_dir), trial_meta(protocol, trial, "sim"))
+    return execute_trial(job, TrialDevices(d.arm, d.sensor, clock, world=d.world),
+                         stop_requested=lambda: False, stop_reason=None, confirm=None)  # fmt: skip
 
-    def record_result(r: TrialResult) -> None:
-        journal.append(r.trial_id, r.status, r.reason, path=Path(r.path).name if r.path else "")
-        results.append(r)
-        on_result(r)
 
-    if jobs <= 1 or realtime or len(trials) <= 1:
-        for t in trials:
-            journal.append(t.trial_id, "started")
-            record_result(run_sim_trial(protocol, t, str(out_dir), realtime))
-        return results
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        pending: dict[Future, Trial] = {}
-        queue = list(trials)
-        while queue or pending:
-            while queue and len(pending) < jobs:
-                t = queue.pop(0)
-                journal.append(t.trial_id, "started")
-                pending[pool.submit(run_sim_trial, protocol, t, str(out_dir))] = t
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                t = pending.pop(fut)
-                try:
-                    record_result(fut.result())
-                except Exception as exc:  # the worker's trial code already stopped its arm
-                    record_result(TrialResult(t.trial_id, FAILED, f"{type(exc).__name__}: {exc}"))
-    order = {t.trial_id: i for i, t in enumerate(trials)}
-    return sorted(results, key=lambda r: order[r.trial_id])
+_WORKER_STOP: Any = None  # the pool's shared stop event, in a worker process
+
+
+def _worker_init(stop_event: Any) -> None:
+    global _WORKER_STOP
+    ignore_in_worker()
+    _WORKER_STOP = stop_event
+
+
+def _worker_stop_requested() -> bool:
+    return _WORKER_STOP is not None and _WORKER_STOP.is_set()
+
+
+def _pool_trial(job: TrialJob) -> TrialResult:
+    """A trial in a pool worker: simulated devices on the simulated clock, prompts answered yes."""
+    operator = AutoOperator(Journal(Path(job.journal_path)) if job.journal_path else None)
+    return execute_trial(
+        job, SimRig(job.protocol).trial_devices(job.trial),
+        stop_requested=_worker_stop_requested,
+        stop_reason=lambda: "interrupted by the operator (the session was asked to stop)",
+        confirm=lambda text: operator.ask(job.trial.trial_id, GRASP, text),
+    )  # fmt: skip
+
+
+class _Inline:
+    """Runs each trial in this process, synchronously: any rig, interactive prompts, real-time signals."""
+
+    def __init__(self, run_one: Callable[[TrialJob], TrialResult]) -> None:
+        self.run_one = run_one
+
+    def submit(self, job: TrialJob) -> Future:
+        fut: Future = Future()
+        fut.set_result(self.run_one(job))
+        return fut
+
+    def wait(self, running: Iterable[Future]) -> set[Future]:
+        return set(running)
+
+    def request_stop(self) -> None:
+        pass
+
+    def kill(self) -> None:
+        pass
+
+    def shutdown(self) -> None:
+        pass
+
+
+class _Pool:
+    """`jobs` worker processes for the unattended dry run; they ignore signals and poll `stop_event`."""
+
+    def __init__(self, jobs: int) -> None:
+        ctx = mp.get_context()
+        self.stop_event = ctx.Event()
+        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
+                                        initargs=(self.stop_event,))  # fmt: skip
+
+    def submit(self, job: TrialJob) -> Future:
+        return self.pool.submit(_pool_trial, job)
+
+    def wait(self, running: Iterable[Future]) -> set[Future]:
+        done, _ = wait(list(running), timeout=0.1, return_when=FIRST_COMPLETED)  # short: the stop is polled
+        return done
+
+    def request_stop(self) -> None:
+        self.stop_event.set()  # from ordinary code, never inside the signal handler
+
+    def kill(self) -> None:
+        """A second interrupt: the workers (simulated devices only) are killed; their .part logs stay."""
+        self.stop_event.set()
+        for child in mp.active_children():  # this process's only multiprocessing children are the workers
+            child.kill()
+        self.pool.shutdown(wait=False, cancel_futures=True)
+
+    def shutdown(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+@dataclass
+class SessionObserver:
+    """What the CLI shows as the session runs (library code does not print)."""
+
+    started: Callable[[Trial, int], None] = lambda trial, attempt: None
+    finished: Callable[[TrialResult], None] = lambda result: None
+    note: Callable[[str], None] = lambda text: None
+
+
+@dataclass
+class _LoopState:
+    queue: deque[Trial]
+    running: dict[Future, Trial] = field(default_factory=dict)
+    last_valve: str | None = None
+    trip: TrialResult | None = None  # a trial that did not finish: pause for it before the next one
+
+
+@dataclass
+class SessionOutcome:
+    results: list[TrialResult] = field(default_factory=list)
+    stopped: str = ""  # why the session stopped before its last trial; "" when it ran them all
+    interrupted: bool = False  # a signal stopped it
+
+
+class SessionRunner:
+    """Runs trials of a session on a rig: prompts, journal, pauses after trips, interruption."""
+
+    def __init__(
+        self,
+        session: Session,
+        protocol: Protocol,
+        rig: Rig,
+        operator: Operator,
+        *,
+        stop: Any = None,
+        jobs: int = 1,
+        observer: SessionObserver | None = None,
+    ) -> None:
+        self.session = session
+        self.protocol = protocol
+        self.rig = rig
+        self.operator = operator
+        self.stop = stop if stop is not None else NoInterrupts()
+        self.jobs = max(1, jobs)
+        self.observer = observer or SessionObserver()
+        self._inflight: dict[str, Trial] = {}
+        self._devices_meta: dict[str, str] | None = None
+
+    # -- the loop -----------------------------------------------------------------------------
+    def run(self, trials: list[Trial], *, command: str = "run") -> SessionOutcome:
+        """Run `trials` in order; returns when they ran, the operator or the rig stopped the session, or a
+        first signal asked to stop. A second signal raises (KeyboardInterrupt) once the journal says so."""
+        self.session.journal.append("", SESSION_STARTED, command=command, pid=os.getpid(),
+                                    trials=[t.trial_id for t in trials], rig=self.session.spec.to_json(),
+                                    **provenance())  # fmt: skip
+        out = SessionOutcome()
+        executor: Any = self._executor(trials)
+        st = _LoopState(deque(trials))
+        try:
+            while st.queue or st.running:
+                if self.stop.requested and not out.stopped:
+                    out.stopped, out.interrupted = self.stop.reason(), True
+                    executor.request_stop()
+                if not out.stopped:
+                    out.stopped = self._submit_ready(st, executor)
+                if not st.running:
+                    if self.stop.requested and not out.stopped:
+                        continue  # the top of the loop records the interrupt
+                    break
+                for fut in executor.wait(st.running):
+                    self._done(st, fut, out)
+        except KeyboardInterrupt as exc:
+            self._stopped_at_once(executor, exc)
+            raise
+        finally:
+            executor.shutdown()
+        if self.stop.requested:  # a signal, also one that ended a prompt with "no": the interrupt is the reason
+            out.stopped, out.interrupted = self.stop.reason(), True
+        order = {t.trial_id: i for i, t in enumerate(trials)}
+        out.results.sort(key=lambda r: order[r.trial_id])
+        self.session.journal.append("", SESSION_STOPPED, out.stopped or "every trial ran", interrupted=out.interrupted)
+        return out
+
+    def _submit_ready(self, st: _LoopState, executor: Any) -> str:
+        """Start trials while there is room; "" or why the session must stop."""
+        while st.queue and len(st.running) < self.jobs:
+            t = st.queue[0]
+            new_valve = t.valve.name != st.last_valve
+            if (new_valve or st.trip is not None) and st.running:
+                return ""  # a prompt waits for the running trials: the person acts on an idle rig
+            preamble: list[tuple[str, str]] = []  # prompts before the log opens: written first in it
+            if st.trip is not None:
+                trip, st.trip = st.trip, None
+                text, answer = self._pause(trip)
+                if not answer.yes:
+                    return f"stopped by the operator after {trip.trial_id} {trip.status} ({answer.note})"
+                preamble.append((record.EVENT_PROMPT, f"{text} answer: {answer.note}"))
+            stopped = self._not_ready()
+            if stopped:
+                return stopped
+            if new_valve:
+                text, answer = self._ask_valve(t)
+                if not answer.yes:
+                    return f"the valve was not confirmed at position {t.valve.name} ({answer.note})"
+                preamble.append((record.EVENT_PROMPT, f"{text} answer: {answer.note}"))
+                st.last_valve = t.valve.name
+            if self.stop.requested:
+                return ""  # asked to stop while a prompt waited: the loop records it
+            st.queue.popleft()
+            st.running[executor.submit(self._prepare(t, tuple(preamble)))] = t
+        return ""
+
+    def _done(self, st: _LoopState, fut: Future, out: SessionOutcome) -> None:
+        r = self._collect(fut, st.running.pop(fut))
+        out.results.append(r)
+        if r.status == FINISHED or self.stop.requested or not (st.queue or st.running):
+            return
+        if self.protocol.safety.on_trip == "pause":
+            st.trip = st.trip or r
+        else:
+            self.observer.note(f"{r.trial_id} {r.status}; safety.on_trip = continue: moving on")
+
+    def _stopped_at_once(self, executor: Any, exc: BaseException) -> None:
+        """A second signal: what was running is failed in the journal (its log closed or left as .part)."""
+        executor.kill()
+        name = self.stop.name
+        why = f"stopped at once by a second signal (after {name})" if name else type(exc).__name__
+        for tid in list(self._inflight):
+            self.session.journal.append(tid, FAILED, why, path="")
+        self._inflight.clear()
+        self.session.journal.append("", SESSION_STOPPED, why, interrupted=True)
+
+    def _executor(self, trials: list[Trial]) -> Any:
+        # Parallel only where nothing is real: simulated devices, simulated clock, prompts answered yes.
+        spec = self.session.spec
+        parallel = (self.jobs > 1 and len(trials) > 1 and isinstance(self.operator, AutoOperator)
+                    and spec.driver == "sim" and spec.sensor == "sim" and not spec.wall_clock)  # fmt: skip
+        if not parallel:
+            self.jobs = 1
+            return _Inline(self._run_inline)
+        return _Pool(self.jobs)
+
+    # -- prompts ------------------------------------------------------------------------------
+    def _ask_valve(self, t: Trial) -> tuple[str, Answer]:
+        v = t.valve
+        x, y, z = v.position_m
+        r, p, w = v.rpy_deg
+        text = (f"Put the valve at position {v.name} (x {x:.3f}, y {y:.3f}, z {z:.3f} m; rpy {r:g}, {p:g}, {w:g}°) "
+                f"for trial {t.trial_id}. Is it there?")  # fmt: skip
+        return text, self.operator.ask(t.trial_id, VALVE_POSITION, text)
+
+    def _pause(self, r: TrialResult) -> tuple[str, Answer]:
+        text = (f"Trial {r.trial_id} {r.status}: {r.reason}. The arm is stopped. Check the rig; "
+                "go on with the next trial?")  # fmt: skip
+        return text, self.operator.ask(r.trial_id, SAFETY_PAUSE, text)
+
+    def _not_ready(self) -> str:
+        try:
+            self.rig.check_ready()
+        except RigNotReady as exc:
+            return str(exc)
+        return ""
+
+    # -- one trial ----------------------------------------------------------------------------
+    def _prepare(self, t: Trial, preamble: tuple[tuple[str, str], ...]) -> TrialJob:
+        s = self.session
+        for src, dst in move_aside(s.directory, t.trial_id):
+            s.journal.append("", MOVED_ASIDE, f"{src} → {dst}", trial=t.trial_id, **{"from": src, "to": dst})
+        attempt = trial_states(s.journal.entries()).get(t.trial_id, TrialState(t.trial_id)).attempts + 1
+        if self._devices_meta is None:
+            self._devices_meta = self.rig.describe()
+        meta = trial_meta(self.protocol, t, self.rig.driver, **provenance(), session=s.name, attempt=attempt,
+                          sensor=self.rig.sensor_kind, **self._devices_meta)  # fmt: skip
+        s.journal.append(t.trial_id, STARTED, attempt=attempt)
+        self._inflight[t.trial_id] = t
+        self.observer.started(t, attempt)
+        return TrialJob(self.protocol, t, str(s.directory), meta, preamble, str(s.journal.path))
+
+    def _run_inline(self, job: TrialJob) -> TrialResult:
+        t = job.trial
+        path = Path(job.out_dir) / f"{t.trial_id}.mcap"
+        try:
+            devices = self.rig.trial_devices(t)
+            return execute_trial(
+                job, devices, stop_requested=self.stop, stop_reason=self.stop.reason,
+                confirm=lambda text: self.operator.ask(t.trial_id, GRASP, text),
+            )  # fmt: skip
+        except Exception as exc:  # run_trial already stopped the arm and closed the log as failed
+            return TrialResult(
+                t.trial_id, FAILED, f"{type(exc).__name__}: {exc}", path=str(path) if path.exists() else ""
+            )
+
+    def _collect(self, fut: Future, t: Trial) -> TrialResult:
+        try:
+            r = fut.result()
+        except Exception as exc:  # a worker that died or raised; its trial code stopped its arm
+            path = Path(self.session.directory) / f"{t.trial_id}.mcap"
+            r = TrialResult(t.trial_id, FAILED, f"{type(exc).__name__}: {exc}", path=str(path) if path.exists() else "")
+        self._inflight.pop(t.trial_id, None)
+        self.session.journal.append(
+            r.trial_id, r.status, r.reason, path=Path(r.path).name if r.path else "", ticks=r.ticks,
+            duration_s=round(r.duration_s, 6),
+        )  # fmt: skip
+        self.observer.finished(r)
+        return r
 
 
 def result_row(r: TrialResult) -> dict:
     return asdict(r)
+
+
+def load_for_resume(directory: Path, protocol_path: Path | None = None) -> tuple[Session, Protocol]:
+    """Open (and lock) a session and its protocol for `valve resume`; raises SessionError/ProtocolError."""
+    session = open_session(directory)
+    try:
+        protocol = session_protocol(session, protocol_path)
+    except (SessionError, ProtocolError):
+        session.close()
+        raise
+    return session, protocol

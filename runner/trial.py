@@ -3,13 +3,21 @@
 Every phase runs on the same fixed-rate loop and logs the same topics, so the dry run and the
 hardware run differ only in the drivers and the clock. The arm is stopped on every way out of
 `run_trial`: a normal end, a safety trip, an operator interrupt, or an exception.
+
+Python logging records raised while the trial runs (from any thread: drivers log from their own) are
+queued and written to the log's /events by the loop's thread, which alone owns the writer. The log is
+flushed every FLUSH_EVERY_S of trial time and before an operator prompt, so a killed process loses at
+most that much of the trial (`valve recover` salvages the rest).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
+import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,6 +35,7 @@ from runner.control import haptic_step
 from runner.filters import LowPass
 from runner.log import TrialLog
 from runner.loop import FixedRateLoop, Tick
+from runner.operator import Answer
 from runner.safety import SafetyLimits, SafetyMonitor
 
 STOP_FILTER_CUTOFF_HZ = 2.0  # low-pass on τ_xy for the stop criterion (the torque loops are ~2ω^G/2π)
@@ -34,6 +43,8 @@ GRIPPER_SETTLE_S = 0.5  # time the grasp and the release are given before the ne
 MOVE_GAIN_PER_S = 4.0  # joint-space moves: q̇ = gain·(q_goal − q), capped
 MOVE_TOLERANCE_RAD = 2e-3
 SPEED_MARGIN = 0.9  # moves use this fraction of the arm's speed cap
+FLUSH_EVERY_S = 1.0  # the crash-loss window of a trial log (a flush closes an MCAP chunk)
+PLAN_MARGIN_RAD = math.radians(2.0)  # planned poses stay this far inside the joint limits (as the Gen3 driver)
 
 # Trial outcomes (journal and log "outcome" status).
 FINISHED, ABORTED, FAILED = "finished", "aborted", "failed"
@@ -72,7 +83,10 @@ class TrialSetup:
     t_valve_in_base: np.ndarray
     mount: SensorMountFrame
     stop_requested: Callable[[], bool] = lambda: False
-    confirm: Callable[[str], None] | None = None  # operator prompt; None answers yes (dry run)
+    stop_reason: Callable[[], str] | None = None  # the abort reason when stop_requested() turns true
+    confirm: Callable[[str], Answer] | None = None  # operator prompt; None answers yes (dry run)
+    on_tick: Callable[[], None] | None = None  # at the start of every tick, before the sensor is read
+    preamble: tuple[tuple[str, str], ...] = ()  # (kind, text) events from before the log opened
 
 
 def valve_transform(position_m, rpy_deg) -> np.ndarray:
@@ -129,6 +143,7 @@ class _TrialRun:
                 max_correction_deg=p.safety.max_correction_deg,
                 max_joint_speed_rad_s=p.safety.max_joint_speed_rad_s,
                 max_overrun_streak=p.safety.max_overrun_streak,
+                joint_margin_rad=PLAN_MARGIN_RAD,
             )
         )
         self.wall_t0_ns = time.time_ns()
@@ -138,6 +153,8 @@ class _TrialRun:
         self.result = TrialResult(setup.trial.trial_id, FAILED)
         self.state: JointState | None = None
         self.torque_v: np.ndarray | None = None
+        self.capture = LogCapture()
+        self._next_flush_s = FLUSH_EVERY_S
 
     # -- logging ------------------------------------------------------------------------------
     def _log_time(self, t_clock_ns: int) -> int:
@@ -154,9 +171,21 @@ class _TrialRun:
         self.phase = phase
         self.event(record.EVENT_PHASE, phase)
 
+    def write_captured(self) -> None:
+        """The logging records queued since the last tick, as /events (this thread owns the writer)."""
+        while self.capture.records:
+            self.event(record.EVENT_LOG, self.capture.records.popleft())
+
+    def flush(self) -> None:
+        self.write_captured()
+        self.s.log.flush()
+        self._next_flush_s = self._t_s(self.s.clock.now_ns()) + FLUSH_EVERY_S
+
     # -- one tick's I/O -----------------------------------------------------------------------
     def sense(self, tick: Tick) -> None:
         s, log = self.s, self.s.log
+        if s.on_tick is not None:
+            s.on_tick()
         self.state = state = s.arm.read_state()
         log.write(record.JOINT_STATE, self._log_time(tick.t_ns), {
             "t_s": self._t_s(state.t_mono_ns), "q_rad": state.q_rad, "qd_rad_s": state.qd_rad_s,
@@ -180,7 +209,7 @@ class _TrialRun:
         if reason:
             raise TrialAbort(reason)
         if s.stop_requested():
-            raise TrialAbort("interrupted by the operator")
+            raise TrialAbort((s.stop_reason() if s.stop_reason else "") or "interrupted by the operator")
 
     def command(self, tick: Tick, qd: np.ndarray) -> None:
         reason = self.safety.check_command(qd)
@@ -189,7 +218,11 @@ class _TrialRun:
         assert self.state is not None
         if self.q_cmd is None:  # the first command of the trial starts from the measured joints
             self.q_cmd = self.state.q_rad.copy()
-        self.q_cmd = self.q_cmd + qd * self.dt
+        q_next = self.q_cmd + qd * self.dt
+        reason = self.safety.check_position(q_next)  # where the command leads, before it is sent
+        if reason:
+            raise TrialAbort(reason)
+        self.q_cmd = q_next
         if self.mode == "velocity":
             self.s.arm.send_joint_velocities(qd)
         else:
@@ -204,6 +237,10 @@ class _TrialRun:
             "t_s": timing.t_s, "tick": timing.index, "period_s": timing.period_s,
             "compute_s": timing.compute_s, "lateness_s": timing.lateness_s, "overrun": timing.overrun,
         })  # fmt: skip
+        if self.capture.records:
+            self.write_captured()
+        if timing.t_s >= self._next_flush_s:
+            self.flush()
 
     # -- phases -------------------------------------------------------------------------------
     def move(self, phase: str, q_goal: np.ndarray) -> None:
@@ -296,6 +333,30 @@ class _TrialRun:
             if t_c + self.dt > ctrl.duration_s + 1e-9:
                 return
 
+    def planned_targets(self) -> tuple[np.ndarray, np.ndarray]:
+        """IK from where the arm is, checked against the joint limits before anything moves."""
+        try:
+            q_pre, q_grasp = plan_joint_targets(self.protocol, self.s.trial, self.s.arm.read_state().q_rad)
+            for name, q in (("pre-grasp", q_pre), ("grasp", q_grasp)):
+                try:
+                    kin.check_joint_limits(q, margin_rad=PLAN_MARGIN_RAD)
+                except ValueError as exc:
+                    raise ValueError(f"{name} pose: {exc}") from None
+        except ValueError as exc:
+            raise TrialAbort(f"planning: {exc}") from None
+        return q_pre, q_grasp
+
+    def confirm(self, text: str) -> None:
+        """The operator's grasp check; the arm holds still while the prompt waits."""
+        if self.s.confirm is None:
+            return
+        self.event(record.EVENT_PROMPT, text)
+        self.flush()  # a prompt may wait for minutes: what came before it is on disk
+        answer = self.s.confirm(text)
+        self.event(record.EVENT_PROMPT, f"answer: {answer.note}")
+        if not answer.yes:
+            raise TrialAbort(f"the operator did not confirm the grasp ({answer.note})")
+
     def retract_target(self) -> np.ndarray:
         q = self.s.arm.read_state().q_rad
         tool = kin.forward_kinematics(q, self.protocol.arm.tool_offset_m)
@@ -304,14 +365,13 @@ class _TrialRun:
 
     def run(self) -> TrialResult:
         s, r = self.s, self.result
-        q_pre, q_grasp = plan_joint_targets(self.protocol, s.trial, s.arm.read_state().q_rad)
+        for kind, text in s.preamble:
+            self.event(kind, text)
+        q_pre, q_grasp = self.planned_targets()
         self.move("approach", q_pre)
         self.move("descend", q_grasp)
         self.hold("grasp", GRIPPER_SETTLE_S, lambda: s.arm.set_gripper(1.0))
-        if s.confirm is not None:
-            self.event(record.EVENT_PROMPT, "confirm the grasp")
-            s.confirm("Confirm the gripper holds the valve")
-            self.event(record.EVENT_PROMPT, "grasp confirmed")
+        self.confirm(f"Trial {s.trial.trial_id}: does the gripper hold the valve?")
         self.correct()
         self.hold("release", GRIPPER_SETTLE_S, lambda: s.arm.set_gripper(0.0))
         self.move("retract", self.retract_target())
@@ -320,38 +380,50 @@ class _TrialRun:
 
 
 def run_trial(setup: TrialSetup) -> TrialResult:
-    """Run one trial to its end and close its log; the arm is stopped on every exit path."""
+    """Run one trial to its end and close its log; the arm is stopped on every exit path.
+
+    A safety trip or an operator interrupt (TrialAbort) ends the trial as aborted and returns; anything
+    else (a driver error, KeyboardInterrupt) ends it as failed, and is re-raised once the arm is stopped
+    and the log closed."""
     run = _TrialRun(setup)
     r = run.result
     wall0 = time.perf_counter()
+    root = logging.getLogger()
+    root.addHandler(run.capture)
     try:
         run.run()
     except TrialAbort as exc:
         r.status, r.reason = ABORTED, str(exc)
     except BaseException as exc:  # KeyboardInterrupt included: stop, record, re-raise
-        r.status, r.reason = FAILED, f"{type(exc).__name__}: {exc}"
-        _safe_stop(setup.arm)
-        _close_log(run, r)
+        r.status, r.reason = FAILED, f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
         raise
     finally:
-        _safe_stop(setup.arm)
-    if r.status != FINISHED:
-        run.event(record.EVENT_SAFETY if r.status == ABORTED else record.EVENT_MESSAGE, r.reason)
-    _close_log(run, r)
-    r.wall_s = time.perf_counter() - wall0
+        stop_error = _safe_stop(setup.arm)
+        root.removeHandler(run.capture)
+        with contextlib.suppress(Exception):  # the record of the stop must not mask the original error
+            if r.status != FINISHED:
+                run.event(record.EVENT_SAFETY if r.status == ABORTED else record.EVENT_MESSAGE, r.reason)
+            run.event(record.EVENT_MESSAGE, f"arm stop failed: {stop_error}" if stop_error else "arm stopped")
+        _close_log(run, r)
+        r.wall_s = time.perf_counter() - wall0
     return r
 
 
-def _safe_stop(arm: Arm) -> None:
-    # The stop must not mask the original error; the driver logs its own failure.
-    with contextlib.suppress(Exception):
+def _safe_stop(arm: Arm) -> str:
+    """Stop the arm; "" or what went wrong. The stop must not mask the original error."""
+    try:
         arm.stop()
+    except Exception as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return ""
 
 
 def _close_log(run: _TrialRun, r: TrialResult) -> None:
     if run.s.log is None or getattr(run, "_log_closed", False):
         return
     run._log_closed = True
+    with contextlib.suppress(Exception):  # the records raised while stopping; never mask the real error
+        run.write_captured()
     r.ticks = run.loop.stats.ticks
     r.duration_s = run._t_s(run.s.clock.now_ns())
     r.overruns = run.loop.stats.overruns
@@ -365,9 +437,33 @@ def _close_log(run: _TrialRun, r: TrialResult) -> None:
         "final_n": r.final_n,
         "final_tau_radius_nm": r.final_tau_radius_nm,
         "convergence_time_s": "" if r.convergence_time_s is None else r.convergence_time_s,
+        "sensor_counters": _sensor_counters(run.s.sensor),
         **{f"timing_{k}": v for k, v in r.timing.items()},
     }
     if r.status == FAILED:
         r.path = str(run.s.log.abort(r.reason))
     else:
         r.path = str(run.s.log.finish(outcome))
+
+
+def _sensor_counters(sensor: WrenchSensor) -> str:
+    """The sensor's counters (received, lost, ...) at the end, as JSON: the log's loss accounting."""
+    try:
+        return json.dumps(sensor.health().counters, sort_keys=True)
+    except Exception:  # a dead sensor must not stop the log from closing
+        return "{}"
+
+
+class LogCapture(logging.Handler):
+    """Queues formatted logging records from any thread; the trial loop writes them to /events."""
+
+    def __init__(self, level: int = logging.INFO, maxlen: int = 10_000) -> None:
+        super().__init__(level)
+        self.records: deque[str] = deque(maxlen=maxlen)  # a flood drops the oldest, never blocks a driver
+        self.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+
+    def emit(self, rec: logging.LogRecord) -> None:
+        try:
+            self.records.append(self.format(rec))
+        except Exception:
+            self.handleError(rec)

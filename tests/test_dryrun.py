@@ -228,7 +228,7 @@ def test_an_exception_stops_the_arm_and_keeps_the_log(tmp_path: Path) -> None:
 def test_cli_run_writes_one_log_per_trial_and_a_journal(tmp_path: Path) -> None:
     out = tmp_path / "session"
     res = CliRunner().invoke(
-        app, ["run", str(TABLE1), "--sim", "--out", str(out), "--limit", "2", "--jobs", "2",
+        app, ["run", str(TABLE1), "--sim", "--out", str(out), "--limit", "2", "--jobs", "2", "--yes",
               "--set", "controller.duration_s=2", "--set", "controller.stop.hold_s=0"],
     )  # fmt: skip
     assert res.exit_code == 0, res.output

@@ -1,0 +1,132 @@
+"""Clean interruption: the first Ctrl-C (or SIGTERM) asks for a safe stop, a second one stops at once.
+
+`Interrupts` replaces the SIGINT and SIGTERM handlers while a session runs (main thread only):
+- the first signal only sets a flag. The trial loop polls it every tick (`TrialSetup.stop_requested`) and
+  ends the trial as aborted: arm stopped, log finished, journal updated; the session starts nothing more;
+- a second signal raises `ForcedStop` wherever the main thread is, e.g. inside a driver call that hangs.
+  It is a KeyboardInterrupt, so `run_trial` still stops the arm and closes the log on its way out, and
+  the drivers' context managers close the devices;
+- while an operator prompt waits for input (`immediate()`), the first signal raises `PromptInterrupted`
+  at once: nothing moves during a prompt, and waiting for Enter is not a safe stop.
+
+The handler only sets attributes and raises: no locks, no I/O, nothing that could deadlock inside it.
+Worker processes of the dry run's pool ignore both signals (`ignore_in_worker`); a terminal's Ctrl-C
+reaches the whole process group, and only the parent decides what a signal means.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+from types import FrameType, TracebackType
+from typing import Any
+
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class ForcedStop(KeyboardInterrupt):
+    """A second interrupt: stop at once (the arm is still stopped by the code unwinding)."""
+
+
+class PromptInterrupted(KeyboardInterrupt):
+    """An interrupt while an operator prompt waited for input."""
+
+
+def signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+class Interrupts:
+    """Context manager owning SIGINT/SIGTERM; `requested` turns true at the first one."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.signum = 0
+        self._immediate = 0
+        self._previous: dict[int, Any] = {}
+
+    # -- what the session reads ---------------------------------------------------------------
+    @property
+    def requested(self) -> bool:
+        return self.count > 0
+
+    @property
+    def name(self) -> str:
+        """ "SIGINT" or "SIGTERM" (the first signal), "" before one."""
+        return signal_name(self.signum) if self.signum else ""
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's convention: 128 + the signal number (130 for SIGINT, 143 for SIGTERM)."""
+        return 128 + (self.signum or signal.SIGINT)
+
+    def reason(self) -> str:
+        return f"interrupted by the operator ({self.name})" if self.signum else ""
+
+    def __call__(self) -> bool:  # usable as TrialSetup.stop_requested
+        return self.count > 0
+
+    @contextlib.contextmanager
+    def immediate(self) -> Iterator[None]:
+        """While the block runs (a prompt waiting for input), the first signal raises PromptInterrupted."""
+        self._immediate += 1
+        try:
+            if self.count:  # already asked to stop: do not wait for an answer
+                raise PromptInterrupted()
+            yield
+        finally:
+            self._immediate -= 1
+
+    # -- the handler --------------------------------------------------------------------------
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.count += 1
+        if self.count == 1:
+            self.signum = signum
+            if self._immediate:
+                raise PromptInterrupted()
+            return
+        raise ForcedStop()
+
+    def __enter__(self) -> Interrupts:
+        if threading.current_thread() is not threading.main_thread():
+            return self  # signals are delivered to the main thread only; nothing to own here
+        for s in _SIGNALS:
+            self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        self._previous.clear()
+
+
+class NoInterrupts:
+    """A stop source that never fires (library callers and tests that do not own the signals)."""
+
+    count = 0
+    signum = 0
+    requested = False
+    name = ""
+
+    def reason(self) -> str:
+        return ""
+
+    def __call__(self) -> bool:
+        return False
+
+    @contextlib.contextmanager
+    def immediate(self) -> Iterator[None]:
+        yield
+
+
+def ignore_in_worker() -> None:
+    """Pool-worker initializer: the parent handles the signals; a worker must not die mid-write on them."""
+    for s in _SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
