@@ -112,6 +112,7 @@ TOPICS: dict[str, Topic] = {
                 "beta": _NUM,  # rotational admittance used this tick, rad/(N·m·s)
                 "omega_base_rad_s": _vec(3),  # ω^R (eq. 19)
                 "tau_radius_filtered_nm": _NUM,  # ‖τ_xy‖ after the loop's causal low-pass (stop criterion)
+                "correction_rate_rad_s": _NUM,  # |ż_G| = β‖τ × z_G‖, bounded by safety.max_correction_rate_deg_s
             },
             "Haptic update law state, one per control tick",
         ),

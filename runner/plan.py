@@ -149,11 +149,6 @@ def _check_envelope(protocol: Protocol, plan: TrialPlan, cap: float, contact_mod
             f"the spin ({spin:g} rad/s) leaves under {100 * (1 - SPIN_HEADROOM):.0f}% of the speed cap "
             "to the correction itself"
         )
-    if ctrl.admittance != "constant":  # the policy lives in runner/control.py; the loop does not call it yet
-        plan.warnings.append(
-            f"controller.admittance = {ctrl.admittance!r}: the trial loop runs the constant beta "
-            f"({ctrl.beta:g}); the policy is not wired into runner/trial.py yet"
-        )
     if contact_model:
         s = protocol.sim
         peak = 2.0 * s.k_n_per_m * s.r_g_m * s.r_v_m * math.tan(math.radians(plan.misalignment_deg))

@@ -31,7 +31,7 @@ from drivers.sim.valve import spin_angle
 from drivers.wrench import SensorMountFrame, sensor_to_valve
 from protocols import record
 from protocols.schema import Protocol, Trial
-from runner.control import haptic_step
+from runner.control import correction_rate, haptic_step, make_admittance
 from runner.filters import LowPass
 from runner.log import TrialLog
 from runner.loop import FixedRateLoop, Tick
@@ -281,6 +281,12 @@ class _TrialRun:
         ctrl, stop = p.controller, p.controller.stop
         self.set_phase("correct")
         lowpass = LowPass(STOP_FILTER_CUTOFF_HZ, ctrl.rate_hz)
+        admittance = make_admittance(
+            ctrl.admittance,
+            beta=ctrl.beta,
+            beta_max=ctrl.beta_max,
+            max_rate_rad_s=math.radians(p.safety.max_correction_rate_deg_s),
+        )
         t_valve = s.t_valve_in_base
         tool = p.arm.tool_offset_m
         below_since: float | None = None
@@ -293,7 +299,11 @@ class _TrialRun:
             self.sense(tick)
             if self.torque_v is None:
                 raise TrialAbort("no wrench sample to correct with")
-            step = haptic_step(self.state.q_rad, self.torque_v, t_valve, beta=ctrl.beta,
+            tx, ty = float(self.torque_v[0]), float(self.torque_v[1])  # eq. 30 keeps these two
+            fx, fy = lowpass([tx, ty])
+            radius = math.hypot(fx, fy)
+            beta = admittance.beta(math.hypot(tx, ty), radius)  # docs/admittance.md
+            step = haptic_step(self.state.q_rad, self.torque_v, t_valve, beta=beta,
                                spin_rate=ctrl.spin_rate_rad_s, tool_offset_m=tool)  # fmt: skip
             n1, n2 = step.n
             if t_c == 0.0:
@@ -302,9 +312,6 @@ class _TrialRun:
             if reason:
                 raise TrialAbort(reason)
             self.command(tick, step.qd_rad_s)
-            tx, ty = float(step.tau_in_valve_nm[0]), float(step.tau_in_valve_nm[1])
-            fx, fy = lowpass([tx, ty])
-            radius = math.hypot(fx, fy)
             _, _, theta = spin_angle(step.t_gripper_in_valve[:3, :3])
             if theta_unwrapped is None:
                 theta_unwrapped = theta
@@ -315,9 +322,10 @@ class _TrialRun:
             s.log.write(record.CONTROLLER_STATE, self._log_time(tick.t_ns), {
                 "t_s": tick.t_s, "theta_rad": theta_unwrapped, "n1": n1, "n2": n2,
                 "tilt_x_deg": math.degrees(tilt_x), "tilt_y_deg": math.degrees(tilt_y),
-                "tau_x_nm": tx, "tau_y_nm": ty, "V": step.v, "V_dot": step.v_dot, "beta": ctrl.beta,
+                "tau_x_nm": tx, "tau_y_nm": ty, "V": step.v, "V_dot": step.v_dot, "beta": beta,
                 "omega_base_rad_s": [float(om[0]), float(om[1]), float(om[2])],
                 "tau_radius_filtered_nm": radius,
+                "correction_rate_rad_s": correction_rate(step.n, step.tau_in_valve_nm, beta),
             })  # fmt: skip
             self.close_tick(tick)
             r.final_n = math.hypot(n1, n2)

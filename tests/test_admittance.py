@@ -108,3 +108,42 @@ def test_rate_limited_converges_faster_without_a_higher_peak_rate() -> None:
 
     assert reach(fast) < 0.5 * reach(const)
     assert fast[:, 2].max() <= const[:, 2].max() * (1 + 1e-6)
+
+
+def test_the_adaptive_protocol_runs_through_the_trial_loop(tmp_path) -> None:
+    """paper-table1-adaptive through run_sim_trial: β rises above the paper's, V̇ ≤ 0 on every tick
+    (noise off, so V̇ is the law's own), the rate stays within the limit, and ‖n‖ gets there sooner."""
+    from pathlib import Path
+
+    import orjson
+    from mcap.reader import make_reader
+
+    from protocols import record
+    from protocols.schema import load_protocol
+    from runner.session import run_sim_trial
+
+    root = Path(__file__).resolve().parents[1] / "protocols"
+    quiet = ["sim.torque_noise_nm=0.0", "sim.force_noise_n=0.0"]
+    states = {}
+    for name in ("paper-table1", "paper-table1-adaptive"):
+        protocol = load_protocol(root / f"{name}.toml", quiet)
+        result = run_sim_trial(protocol, protocol.trials()[0], str(tmp_path / name))
+        assert result.status == "finished", result.reason
+        with open(result.path, "rb") as f:
+            messages = make_reader(f).iter_messages(topics=[record.CONTROLLER_STATE])
+            states[name] = [orjson.loads(m.data) for _, _, m in messages]
+    adaptive, constant = states["paper-table1-adaptive"], states["paper-table1"]
+    assert max(s["beta"] for s in adaptive) > 2.0 and {s["beta"] for s in constant} == {0.52}
+    assert all(s["V_dot"] <= 1e-15 for s in adaptive)
+    limit = math.radians(5.0)
+    assert all(s["correction_rate_rad_s"] <= limit * (1 + 1e-9) for s in adaptive)
+    peak = max(s["correction_rate_rad_s"] for s in adaptive)
+    assert peak <= max(s["correction_rate_rad_s"] for s in constant) * 1.001
+
+    def reach(trace, level=0.0025):
+        t0 = trace[0]["t_s"]
+        norms = [math.hypot(s["n1"], s["n2"]) for s in trace]
+        last_above = max(i for i, v in enumerate(norms) if v >= level)
+        return trace[last_above + 1]["t_s"] - t0
+
+    assert reach(adaptive) < 0.5 * reach(constant)
