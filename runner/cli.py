@@ -26,13 +26,23 @@ def version() -> None:
     typer.echo(__version__)
 
 
-from runner import cli_analysis, cli_kortex, cli_netft, cli_run, cli_session  # noqa: E402
+from runner import (  # noqa: E402
+    cli_admittance,
+    cli_analysis,
+    cli_kortex,
+    cli_netft,
+    cli_physics,
+    cli_run,
+    cli_session,
+)
 
 cli_run.register(app)
 cli_session.register(app)
 cli_analysis.register(app)
 cli_netft.register(app)
 cli_kortex.register(app)
+cli_admittance.register(app)
+cli_physics.register(app)
 
 
 def main() -> None:

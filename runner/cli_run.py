@@ -103,6 +103,8 @@ def rig_spec(
     netft_host: str | None,
     netft_port: int,
     netft_http_port: int,
+    physics: str = "spring",
+    physics_params: Path | None = None,
 ) -> RigSpec:
     if sim == bool(robot):
         fail("choose the devices: --sim for the dry run, or --robot HOST for the hardware" if not sim
@@ -113,12 +115,27 @@ def rig_spec(
         sensor=sensor or ("sim" if sim else "netft"),
         realtime=realtime,
         robot_host=robot or "",
+        physics=physics,
+        physics_params=str(physics_params) if physics_params else "",
         netft_host=netft_host or "",
         netft_port=netft_port,
         netft_http_port=netft_http_port,
     )
     checked_preflight(spec)
     return spec
+
+
+def checked_physics(spec: RigSpec, protocol) -> None:
+    """--physics drake needs the extra and a valid parameter file: say so before anything starts."""
+    if spec.physics == "spring":
+        return
+    from drivers.sim.drake_contact import DrakeContactParams, require_pydrake
+
+    try:
+        require_pydrake()
+        DrakeContactParams.from_sim_config(protocol.sim, path=spec.physics_params or None)
+    except (ImportError, ValueError, OSError) as exc:
+        fail(str(exc))
 
 
 def checked_preflight(spec: RigSpec) -> None:
@@ -325,6 +342,12 @@ def run(
     netft_port: int = typer.Option(49152, "--netft-port", help="The box's RDT (UDP) port."),
     netft_http_port: int = typer.Option(80, "--netft-http-port", help="The box's HTTP port (netftapi2.xml)."),
     realtime: bool = typer.Option(False, "--realtime", help="Run the dry run on the wall clock, not simulated time."),
+    physics: str = typer.Option(
+        "spring",
+        "--physics",
+        help=escape("The valve's contact model: spring (the paper's) or drake (pip install -e '.[drake]')."),
+    ),
+    physics_params: Path | None = typer.Option(None, "--physics-params", help="A Drake parameter file (TOML)."),
     limit: int = _LIMIT,
     overrides: list[str] = _SET,
     jobs: int = typer.Option(
@@ -337,7 +360,8 @@ def run(
     """Run every trial of PROTOCOL into a session directory: one MCAP log per trial and a journal."""
     with console_logging():
         protocol = load_checked(protocol_path, overrides)
-        spec = rig_spec(sim, robot, sensor, realtime, netft_host, netft_port, netft_http_port)
+        spec = rig_spec(sim, robot, sensor, realtime, netft_host, netft_port, netft_http_port, physics, physics_params)
+        checked_physics(spec, protocol)
         trials = protocol.trials()[:limit] if limit else protocol.trials()
         out = out or Path("runs") / f"{protocol.name}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"
         try:

@@ -19,6 +19,7 @@ import json
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Protocol
 
@@ -27,6 +28,7 @@ import numpy as np
 from drivers.base import Arm, WrenchSensor
 from drivers.clock import Clock, MonotonicClock, SimClock
 from drivers.sim.arm import SimArm
+from drivers.sim.drake_contact import PHYSICS_KINDS, make_contact_model
 from drivers.sim.world import ContactParams, SensorNoise, SimWrenchSensor, ValveWorld
 from protocols.schema import Protocol as ExperimentProtocol
 from protocols.schema import Trial
@@ -70,8 +72,16 @@ class TrialDevices:
 
 
 def build_sim(
-    protocol: ExperimentProtocol, trial: Trial, clock: Clock, *, q0_rad: np.ndarray | None = None
+    protocol: ExperimentProtocol,
+    trial: Trial,
+    clock: Clock,
+    *,
+    q0_rad: np.ndarray | None = None,
+    physics: str = "spring",
+    physics_params: str | Path | None = None,
 ) -> SimDevices:
+    """The simulated arm, valve world and sensor for one trial. physics: the valve's contact model,
+    "spring" (the paper's closed form) or "drake" (hydroelastic contact; the optional extra)."""
     sim, arm_cfg = protocol.sim, protocol.arm
     arm = SimArm(
         clock,
@@ -86,6 +96,7 @@ def build_sim(
         valve_transform(trial.valve.position_m, trial.valve.rpy_deg),
         ContactParams(sim.k_n_per_m, sim.r_g_m, sim.r_v_m),
         sensor_mount(protocol),
+        model=None if physics == "spring" else make_contact_model(physics, sim, params_path=physics_params),
     )
     noise = SensorNoise(
         force_sigma_n=sim.force_noise_n,
@@ -122,6 +133,8 @@ class RigSpec:
     sensor: str = "sim"  # "sim", "netft-sim" or "netft"
     realtime: bool = False  # the all-simulated rig on the wall clock (the others always are)
     robot_host: str = ""
+    physics: str = "spring"  # the simulated valve's contact model: "spring" or "drake"
+    physics_params: str = ""  # a Drake parameter file (data/physics/drake-default.toml when empty)
     netft_host: str = ""
     netft_port: int = NETFT_RDT_PORT
     netft_http_port: int = NETFT_HTTP_PORT
@@ -132,8 +145,8 @@ class RigSpec:
 
     @property
     def kind(self) -> str:
-        """What resume insists on keeping: the driver and the sensor, not the addresses."""
-        return f"{self.driver}/{self.sensor}"
+        """What resume insists on keeping: the driver, the sensor and the physics, not the addresses."""
+        return f"{self.driver}/{self.sensor}" + ("" if self.physics == "spring" else f"/{self.physics}")
 
     def check(self) -> None:
         """Refuse combinations that make no sense, before anything is touched."""
@@ -141,6 +154,10 @@ class RigSpec:
             raise RigError(f"unknown driver {self.driver!r}: expected one of {', '.join(DRIVERS)}")
         if self.sensor not in SENSORS:
             raise RigError(f"--sensor {self.sensor!r}: expected one of {', '.join(SENSORS)}")
+        if self.physics not in PHYSICS_KINDS:
+            raise RigError(f"--physics {self.physics!r}: expected one of {', '.join(PHYSICS_KINDS)}")
+        if self.physics != "spring" and self.driver != "sim":
+            raise RigError("--physics simulates the valve: it needs --sim")
         if self.driver == "sim":
             if self.sensor == "netft":
                 raise RigError("--sensor netft needs the real arm (--robot HOST): the simulated valve has no "
@@ -182,9 +199,10 @@ def open_rig(spec: RigSpec, protocol: ExperimentProtocol, *, start_q_rad: np.nda
     spec.check()
     if spec.driver == "hardware":
         return HardwareRig(spec, protocol)
+    physics = {"physics": spec.physics, "physics_params": spec.physics_params or None}
     if spec.sensor == "netft-sim":
-        return NetFTSimRig(protocol, start_q_rad=start_q_rad)
-    return SimRig(protocol, realtime=spec.realtime, start_q_rad=start_q_rad)
+        return NetFTSimRig(protocol, start_q_rad=start_q_rad, **physics)
+    return SimRig(protocol, realtime=spec.realtime, start_q_rad=start_q_rad, **physics)
 
 
 class Rig(Protocol):
@@ -221,19 +239,27 @@ class SimRig(_NoContext):
     driver, sensor_kind = "sim", "sim"
 
     def __init__(
-        self, protocol: ExperimentProtocol, *, realtime: bool = False, start_q_rad: np.ndarray | None = None
+        self,
+        protocol: ExperimentProtocol,
+        *,
+        realtime: bool = False,
+        start_q_rad: np.ndarray | None = None,
+        physics: str = "spring",
+        physics_params: str | Path | None = None,
     ) -> None:
         self.protocol = protocol
         self.realtime = realtime
         self.start_q_rad = start_q_rad
+        self.physics, self.physics_params = physics, physics_params
 
     def trial_devices(self, trial: Trial) -> TrialDevices:
         clock: Clock = MonotonicClock() if self.realtime else SimClock()
-        d = build_sim(self.protocol, trial, clock, q0_rad=self.start_q_rad)
+        d = build_sim(self.protocol, trial, clock, q0_rad=self.start_q_rad, physics=self.physics,
+                      physics_params=self.physics_params)  # fmt: skip
         return TrialDevices(d.arm, d.sensor, clock, world=d.world)
 
     def describe(self) -> dict[str, str]:
-        sim = {"driver": "sim", "clock": "wall" if self.realtime else "simulated"}
+        sim = {"driver": "sim", "clock": "wall" if self.realtime else "simulated", "physics": self.physics}
         return {"arm_device": json.dumps(sim), "sensor_device": json.dumps({"driver": "sim"})}
 
 
@@ -263,9 +289,17 @@ class NetFTSimRig:
 
     driver, sensor_kind = "sim", "netft-sim"
 
-    def __init__(self, protocol: ExperimentProtocol, *, start_q_rad: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        protocol: ExperimentProtocol,
+        *,
+        start_q_rad: np.ndarray | None = None,
+        physics: str = "spring",
+        physics_params: str | Path | None = None,
+    ) -> None:
         self.protocol = protocol
         self.start_q_rad = start_q_rad
+        self.physics, self.physics_params = physics, physics_params
         sim = protocol.sim
         self.snapshot = WrenchSnapshot(sim.force_bias_n, sim.torque_bias_nm)
         self.clock = MonotonicClock()
@@ -298,7 +332,8 @@ class NetFTSimRig:
         self._stack.close()
 
     def trial_devices(self, trial: Trial) -> TrialDevices:
-        d = build_sim(self.protocol, trial, self.clock, q0_rad=self.start_q_rad)
+        d = build_sim(self.protocol, trial, self.clock, q0_rad=self.start_q_rad, physics=self.physics,
+                      physics_params=self.physics_params)  # fmt: skip
         self.snapshot.reset()
         self.reader.drain()  # samples from between trials belong to no trial
         world = d.world

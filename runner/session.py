@@ -384,6 +384,8 @@ class TrialJob:
     meta: dict[str, object]
     preamble: tuple[tuple[str, str], ...] = ()
     journal_path: str = ""
+    physics: str = "spring"  # the simulated valve's contact model (RigSpec.physics)
+    physics_params: str = ""
 
 
 def execute_trial(
@@ -407,10 +409,12 @@ def execute_trial(
         return run_trial(setup)
 
 
-def run_sim_trial(protocol: Protocol, trial: Trial, out_dir: str, realtime: bool = False) -> TrialResult:
+def run_sim_trial(
+    protocol: Protocol, trial: Trial, out_dir: str, realtime: bool = False, *, physics: str = "spring"
+) -> TrialResult:
     """One trial on the simulated drivers, outside any session (no prompts, nothing journaled)."""
     clock = MonotonicClock() if realtime else SimClock()
-    d = build_sim(protocol, trial, clock)
+    d = build_sim(protocol, trial, clock, physics=physics)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     job = TrialJob(protocol, trial, str(out_dir), trial_meta(protocol, trial, "sim"))
     return execute_trial(job, TrialDevices(d.arm, d.sensor, clock, world=d.world),
@@ -434,7 +438,8 @@ def _pool_trial(job: TrialJob) -> TrialResult:
     """A trial in a pool worker: simulated devices on the simulated clock, prompts answered yes."""
     operator = AutoOperator(Journal(Path(job.journal_path)) if job.journal_path else None)
     return execute_trial(
-        job, SimRig(job.protocol).trial_devices(job.trial),
+        job,
+        SimRig(job.protocol, physics=job.physics, physics_params=job.physics_params or None).trial_devices(job.trial),
         stop_requested=_worker_stop_requested,
         stop_reason=lambda: "interrupted by the operator (the session was asked to stop)",
         confirm=lambda text: operator.ask(job.trial.trial_id, GRASP, text),
@@ -671,7 +676,9 @@ class SessionRunner:
         s.journal.append(t.trial_id, STARTED, attempt=attempt)
         self._inflight[t.trial_id] = t
         self.observer.started(t, attempt)
-        return TrialJob(self.protocol, t, str(s.directory), meta, preamble, str(s.journal.path))
+        spec = s.spec
+        return TrialJob(self.protocol, t, str(s.directory), meta, preamble, str(s.journal.path),
+                        physics=spec.physics, physics_params=spec.physics_params)  # fmt: skip
 
     def _run_inline(self, job: TrialJob) -> TrialResult:
         t = job.trial
