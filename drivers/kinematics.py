@@ -18,6 +18,8 @@ from collections.abc import Sequence
 
 import numpy as np
 from scipy.linalg.lapack import dgesdd as _gesdd
+from scipy.linalg.lapack import dgesv as _gesv
+from scipy.linalg.lapack import dpotrf as _potrf
 
 N_JOINTS = 7
 ROBOTIQ_2F85_OFFSET_M = 0.120
@@ -77,29 +79,43 @@ def _raise_limit(q: list[float], j: int, margin_rad: float) -> None:
     )
 
 
-def _chain_scalar(q: np.ndarray, tool_offset_m: float) -> tuple[list, list, list, list]:
+def _q_list(q: Sequence[float]) -> list[float]:
+    """q as 7 checked Python floats (the hot path's `_as_q`: no array is made for a float64 (7,) array)."""
+    if type(q) is np.ndarray and q.shape == (N_JOINTS,) and q.dtype == np.float64:
+        values = q.tolist()
+    else:
+        values = _as_q(q).tolist()
+    if not math.isfinite(sum(values)):  # NaN or ±inf anywhere makes the sum non-finite
+        raise ValueError(f"q must be finite, got {np.asarray(q)}")
+    return values
+
+
+def _chain_scalar(q: Sequence[float], tool_offset_m: float) -> tuple[list, list, list, list]:
     """Walk the DH chain in scalars: joint axes, joint origins, the tool's rotation columns and position.
 
     With a_i = 0, T_i = Rz(θ)·Tz(d)·Rx(α) only mixes the previous frame's x and y columns and moves
     along its z, so each step costs a few multiplications (numpy on 3-vectors is ~50× slower here).
+    `q` is a sequence of 7 floats (a list is fastest; an array is converted).
     """
-    x, y, z = (1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)  # base → 0: Rx(π)
-    p = (0.0, 0.0, 0.0)
+    x0, x1, x2, y0, y1, y2, z0, z1, z2 = 1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0  # base → 0: Rx(π)
+    p0 = p1 = p2 = 0.0
     axes, origins = [], []
-    for i, qi in enumerate(q.tolist()):
-        axes.append(z)
-        origins.append(p)
-        th = qi + _THETA0_L[i]
-        c, s, d = math.cos(th), math.sin(th), _D_L[i]
-        p = (p[0] + d * z[0], p[1] + d * z[1], p[2] + d * z[2])
-        cx = (c * x[0] + s * y[0], c * x[1] + s * y[1], c * x[2] + s * y[2])
-        sx = (s * x[0] - c * y[0], s * x[1] - c * y[1], s * x[2] - c * y[2])
-        if _HALF_PI_ROW[i]:  # α = π/2: x' = c·x + s·y, y' = z, z' = s·x − c·y
-            x, y, z = cx, z, sx
+    cos, sin = math.cos, math.sin
+    values = q.tolist() if isinstance(q, np.ndarray) else q
+    for qi, th0, d, half_pi in zip(values, _THETA0_L, _D_L, _HALF_PI_ROW, strict=True):
+        axes.append((z0, z1, z2))
+        origins.append((p0, p1, p2))
+        th = qi + th0
+        c, s = cos(th), sin(th)
+        p0, p1, p2 = p0 + d * z0, p1 + d * z1, p2 + d * z2
+        cx0, cx1, cx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
+        sx0, sx1, sx2 = s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2
+        if half_pi:  # α = π/2: x' = c·x + s·y, y' = z, z' = s·x − c·y
+            x0, x1, x2, y0, y1, y2, z0, z1, z2 = cx0, cx1, cx2, z0, z1, z2, sx0, sx1, sx2
         else:  # α = π: x' = c·x + s·y, y' = s·x − c·y, z' = −z
-            x, y, z = cx, sx, (-z[0], -z[1], -z[2])
-    p = (p[0] + tool_offset_m * z[0], p[1] + tool_offset_m * z[1], p[2] + tool_offset_m * z[2])
-    return axes, origins, [x, y, z], list(p)
+            x0, x1, x2, y0, y1, y2, z0, z1, z2 = cx0, cx1, cx2, sx0, sx1, sx2, -z0, -z1, -z2
+    t = tool_offset_m
+    return axes, origins, [(x0, x1, x2), (y0, y1, y2), (z0, z1, z2)], [p0 + t * z0, p1 + t * z1, p2 + t * z2]
 
 
 _D_L = _D.tolist()
@@ -107,19 +123,31 @@ _THETA0_L = _THETA0.tolist()
 _HALF_PI_ROW = [a == math.pi / 2 for a in _ALPHA.tolist()]
 
 
+def _transform_from_scalars(cols: list, p: list) -> np.ndarray:
+    (x0, x1, x2), (y0, y1, y2), (z0, z1, z2) = cols
+    return np.array([[x0, y0, z0, p[0]], [x1, y1, z1, p[1]], [x2, y2, z2, p[2]], [0.0, 0.0, 0.0, 1.0]])
+
+
+def _jacobian_columns(axes: list, origins: list, p: list) -> list[tuple[float, ...]]:
+    """The Jacobian's 7 columns [z × (p − o); z] as 6-tuples (scalars: the control step's form)."""
+    px, py, pz = p
+    cols = []
+    for (ax, ay, az), (ox, oy, oz) in zip(axes, origins, strict=True):
+        rx, ry, rz = px - ox, py - oy, pz - oz
+        cols.append((ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx, ax, ay, az))
+    return cols
+
+
 def _chain(q: np.ndarray, tool_offset_m: float) -> tuple[list, list, np.ndarray]:
     """Joint axes and origins (lists of 3-tuples, base frame) and the base → tool transform."""
     axes, origins, cols, p = _chain_scalar(q, tool_offset_m)
-    tool = np.empty((4, 4))
-    tool[:3, :3] = np.array(cols).T
-    tool[:3, 3] = p
-    tool[3] = (0.0, 0.0, 0.0, 1.0)
-    return axes, origins, tool
+    return axes, origins, _transform_from_scalars(cols, p)
 
 
 def forward_kinematics(q: Sequence[float], tool_offset_m: float = 0.0) -> np.ndarray:
     """Base → tool frame (4×4): the flange (end effector) moved `tool_offset_m` along its z."""
-    return _chain(_as_q(q), float(tool_offset_m))[2]
+    _, _, cols, p = _chain_scalar(_q_list(q), float(tool_offset_m))
+    return _transform_from_scalars(cols, p)
 
 
 def gripper_transform(offset_m: float = ROBOTIQ_2F85_OFFSET_M, yaw_rad: float = 0.0) -> np.ndarray:
@@ -135,33 +163,75 @@ def gripper_pose(q: Sequence[float], t_gripper_in_flange: np.ndarray) -> np.ndar
 
 
 def _jacobian_from_chain(axes: list, origins: list, tool: np.ndarray) -> np.ndarray:
-    px, py, pz = tool[:3, 3].tolist()
-    cols = []
-    for (ax, ay, az), (ox, oy, oz) in zip(axes, origins, strict=True):
-        rx, ry, rz = px - ox, py - oy, pz - oz
-        cols.append((ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx, ax, ay, az))  # [z × (p − o); z]
-    return np.array(cols).T
+    return np.array(_jacobian_columns(axes, origins, tool[:3, 3].tolist())).T
 
 
 def geometric_jacobian(q: Sequence[float], tool_offset_m: float = 0.0) -> np.ndarray:
     """6×7 geometric Jacobian at the tool point: rows [v; ω] in the base frame."""
-    return _jacobian_from_chain(*_chain(_as_q(q), float(tool_offset_m)))
+    axes, origins, _, p = _chain_scalar(_q_list(q), float(tool_offset_m))
+    return np.array(_jacobian_columns(axes, origins, p)).T
 
 
 def kinematics(q: Sequence[float], tool_offset_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Both the base → tool transform and the Jacobian, from one pass over the chain."""
-    axes, origins, tool = _chain(_as_q(q), float(tool_offset_m))
-    return tool, _jacobian_from_chain(axes, origins, tool)
+    axes, origins, cols, p = _chain_scalar(_q_list(q), float(tool_offset_m))
+    return _transform_from_scalars(cols, p), np.array(_jacobian_columns(axes, origins, p)).T
+
+
+def kinematics_scalar(q: Sequence[float], tool_offset_m: float = 0.0) -> tuple[list, list, list[tuple[float, ...]]]:
+    """`kinematics` for the control step, in scalars: the tool's rotation columns [x, y, z] (3-tuples),
+    its position [px, py, pz], and the Jacobian's 7 columns [v; ω] as 6-tuples. No array is made."""
+    axes, origins, cols, p = _chain_scalar(_q_list(q), float(tool_offset_m))
+    return cols, p, _jacobian_columns(axes, origins, p)
+
+
+_DLS_SIGMA_MIN2_I = _DLS_SIGMA_MIN**2 * np.eye(6)
 
 
 def dls_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x with a·x ≈ b: the exact solve when a is well conditioned, damped near a singularity."""
+    """x with a·x ≈ b: the exact solve when a is well conditioned, damped near a singularity.
+
+    The damping λ² = (1 − (σ_min/σ₀)²)·λ_max² acts only when the smallest singular value σ_min is
+    below σ₀ = _DLS_SIGMA_MIN. For a square `a` one Cholesky factorisation decides that without the
+    SVD: aᵀa − σ₀²I is positive definite exactly when σ_min > σ₀, and then λ = 0 and x is the plain
+    LU solve (the same x as the SVD route, to rounding; 4× cheaper). Otherwise, the SVD.
+    """
+    if a.shape == (6, 6):
+        m = a.T @ a
+        m -= _DLS_SIGMA_MIN2_I
+        if _potrf(m, overwrite_a=1, clean=0)[1] == 0:
+            _, _, x, info = _gesv(a, b)
+            if info == 0:
+                return x
+    return _dls_svd(a, b)
+
+
+def _dls_svd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     u, sv, vt, info = _gesdd(a)  # LAPACK directly: numpy's wrapper costs twice the decomposition
     if info != 0:
         raise np.linalg.LinAlgError(f"SVD did not converge (LAPACK info {info})")
     smin = sv[-1]
     lam2 = 0.0 if smin >= _DLS_SIGMA_MIN else (1.0 - (smin / _DLS_SIGMA_MIN) ** 2) * _DLS_LAMBDA_MAX**2
     return vt.T @ ((sv / (sv * sv + lam2)) * (u.T @ b))
+
+
+def joint_velocities_scalar(jac_cols: list[tuple[float, ...]], omega_in_base: Sequence[float],
+                            spin_rate: float) -> np.ndarray:  # fmt: skip
+    """Eq. 20 (`joint_velocities`) from the Jacobian's columns as `kinematics_scalar` gives them."""
+    qd7 = -float(spin_rate)
+    if not math.isfinite(qd7):
+        raise ValueError(f"spin_rate must be finite, got {spin_rate!r}")
+    w0, w1, w2 = omega_in_base
+    if not math.isfinite(w0 + w1 + w2):
+        raise ValueError(f"omega_in_base must be 3 finite values, got {omega_in_base!r}")
+    c7 = jac_cols[6]
+    rhs = [-c7[0] * qd7, -c7[1] * qd7, -c7[2] * qd7, w0, w1, w2]
+    a = np.array(jac_cols[:6]).T  # rows of this array are the Jacobian's columns: .T is Fortran-ordered
+    x = dls_solve(a, np.array(rhs))  # eq. 20, guarded
+    qd = np.empty(N_JOINTS)
+    qd[:6] = x
+    qd[6] = qd7
+    return qd
 
 
 def joint_velocities(
@@ -190,7 +260,7 @@ def joint_velocities(
     rhs[:3] = -jac[:3, 6] * qd7
     rhs[3:] = omega
     qd = np.empty(N_JOINTS)
-    qd[:6] = dls_solve(jac[:, :6], rhs)  # eq. 20, guarded
+    qd[:6] = dls_solve(np.asarray(jac[:, :6], dtype=float), rhs)  # eq. 20, guarded
     qd[6] = qd7
     return qd
 

@@ -29,6 +29,7 @@ def version() -> None:
 from runner import (  # noqa: E402
     cli_admittance,
     cli_analysis,
+    cli_bench,
     cli_kortex,
     cli_netft,
     cli_physics,
@@ -43,6 +44,7 @@ cli_netft.register(app)
 cli_kortex.register(app)
 cli_admittance.register(app)
 cli_physics.register(app)
+cli_bench.register(app)
 
 
 def main() -> None:

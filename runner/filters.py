@@ -1,8 +1,40 @@
-"""A causal Butterworth low-pass for the loop's stop criterion (scalar state, no allocation per tick)."""
+"""A causal Butterworth low-pass for the loop's stop criterion (scalar state, no allocation per tick).
+
+The filter is designed here (`butter_lowpass_sos`) rather than by scipy.signal.butter: importing
+scipy.signal costs ~0.5 s, paid by every `valve` command and by every dry-run process before its
+first tick, for four coefficients (tests/test_bench.py checks them against scipy's).
+"""
 
 from __future__ import annotations
 
-from scipy.signal import butter
+import cmath
+import math
+
+
+def butter_lowpass_sos(order: int, cutoff_hz: float, rate_hz: float) -> list[tuple[float, ...]]:
+    """Second-order sections (b0, b1, b2, 1, a1, a2) of a digital Butterworth low-pass.
+
+    The analog prototype's poles, pre-warped to the cutoff and mapped by the bilinear transform
+    (scipy.signal.butter's route); every zero at z = −1, each section scaled to unit gain at DC.
+    """
+    if not (isinstance(order, int) and order >= 1):
+        raise ValueError(f"order must be an integer >= 1, got {order!r}")
+    if not 0 < cutoff_hz < rate_hz / 2:
+        raise ValueError(f"cutoff_hz must be in (0, rate_hz/2 = {rate_hz / 2}), got {cutoff_hz}")
+    fs2 = 2.0 * rate_hz
+    warped = fs2 * math.tan(math.pi * cutoff_hz / rate_hz)
+    sections: list[tuple[float, ...]] = []
+    for k in range(order // 2):  # conjugate pairs: the upper-half-plane pole of each
+        s = warped * cmath.exp(1j * math.pi * (2 * k + order + 1) / (2 * order))
+        z = (fs2 + s) / (fs2 - s)
+        a1, a2 = -2.0 * z.real, abs(z) ** 2
+        g = (1.0 + a1 + a2) / 4.0  # (1 + z⁻¹)² has gain 4 at DC
+        sections.append((g, 2.0 * g, g, 1.0, a1, a2))
+    if order % 2:  # the real pole
+        z = (fs2 - warped) / (fs2 + warped)
+        g = (1.0 - z) / 2.0
+        sections.append((g, g, 0.0, 1.0, -z, 0.0))
+    return sections
 
 
 class LowPass:
@@ -11,7 +43,7 @@ class LowPass:
     def __init__(self, cutoff_hz: float, rate_hz: float, *, order: int = 2, channels: int = 2) -> None:
         if not 0 < cutoff_hz < rate_hz / 2:
             raise ValueError(f"cutoff_hz must be in (0, rate_hz/2 = {rate_hz / 2}), got {cutoff_hz}")
-        self._sos = [tuple(map(float, row)) for row in butter(order, cutoff_hz, fs=rate_hz, output="sos")]
+        self._sos = butter_lowpass_sos(order, cutoff_hz, rate_hz)
         self._state = [[[0.0, 0.0] for _ in self._sos] for _ in range(channels)]
         self._primed = False
 
@@ -19,8 +51,9 @@ class LowPass:
         if not self._primed:  # start at steady state on the first value: no start-up transient
             self._prime(values)
         out = []
-        for ch, x in enumerate(values):
-            for (b0, b1, b2, _a0, a1, a2), z in zip(self._sos, self._state[ch], strict=True):
+        sos = self._sos
+        for x, states in zip(values, self._state, strict=True):
+            for (b0, b1, b2, _a0, a1, a2), z in zip(sos, states, strict=True):
                 y = b0 * x + z[0]  # direct form II transposed
                 z[0] = b1 * x - a1 * y + z[1]
                 z[1] = b2 * x - a2 * y

@@ -7,7 +7,10 @@ must never send a flurry of stale commands.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,7 +60,9 @@ class LoopStats:
             "overruns": self.overruns,
             "skipped_deadlines": self.skipped_deadlines,
             "max_overrun_streak": self.max_overrun_streak,
+            "period_error_median_frac": float(np.median(err)),
             "period_error_p99_frac": float(np.percentile(err, 99)),
+            "period_error_max_frac": float(np.max(err)),
             "compute_median_s": float(np.median(computes)),
             "compute_p99_s": float(np.percentile(computes, 99)),
         }
@@ -116,3 +121,28 @@ class FixedRateLoop:
     @property
     def overrun_streak(self) -> int:
         return self._streak
+
+
+@contextlib.contextmanager
+def realtime_priority(priority: int = 50) -> Iterator[bool]:
+    """Run the calling thread under SCHED_FIFO at `priority` while inside; yields whether it was granted.
+
+    For a loop on the wall clock on a machine that also runs other work: under the default scheduler a
+    1 kHz loop waits behind any runnable process for hundreds of µs (docs/performance.md). Threads and
+    processes started inside inherit the policy; those started before (a sensor's receiver thread, a log's
+    writer process) keep theirs. Without the privilege (CAP_SYS_NICE) nothing changes. Linux only.
+    """
+    get, set_ = getattr(os, "sched_getscheduler", None), getattr(os, "sched_setscheduler", None)
+    if get is None or set_ is None:
+        yield False
+        return
+    old_policy, old_param = get(0), os.sched_getparam(0)
+    try:
+        set_(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        set_(0, old_policy, old_param)

@@ -55,7 +55,7 @@ class SafetyMonitor:
     def check_arm(self, state: JointState) -> str | None:
         if state.fault:
             return "arm reports a fault"
-        if not math.isfinite(float(state.q_rad.sum())):
+        if not math.isfinite(sum(state.q_rad.tolist())):
             return "arm reports non-finite joint positions"
         return None
 
@@ -95,5 +95,5 @@ class SafetyMonitor:
 
 
 def _axis(n: tuple[float, float]) -> np.ndarray:
-    v = np.array([n[0], n[1], 1.0])
-    return v / np.linalg.norm(v)
+    s = math.sqrt(n[0] * n[0] + n[1] * n[1] + 1.0)  # scalars: this runs every tick
+    return np.array((n[0] / s, n[1] / s, 1.0 / s))

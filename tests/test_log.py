@@ -6,18 +6,21 @@ import contextlib
 import hashlib
 import json
 import os
+import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
+import lz4.frame
 import numpy as np
 import pytest
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import NonSeekingReader, make_reader
 
 from protocols import record
-from runner.log import TrialLog
+from runner.log import ProcessTrialLog, TrialLog, open_trial_log
 
 PROTOCOL_JSON = '{"name":"test","seed":0}'
 PROTOCOL_SHA = hashlib.sha256(PROTOCOL_JSON.encode()).hexdigest()
@@ -326,3 +329,152 @@ def test_a_failing_abort_does_not_mask_the_original_error(
         raise RuntimeError("boom")
     assert log.abort("again") == tmp_path / "t.mcap.part"  # the data stays where it is
     assert _stream_messages(tmp_path / "t.mcap.part") == written
+
+
+# The fast MCAP path and the writer process ---------------------------------------------------------
+
+
+def _open_process(path: Path, **kw: Any) -> ProcessTrialLog:
+    return ProcessTrialLog(
+        path, trial_meta=TRIAL_META, protocol_json=PROTOCOL_JSON, protocol_sha256=PROTOCOL_SHA, **kw
+    )
+
+
+def _write_session(log: TrialLog | ProcessTrialLog) -> list[tuple[str, int, dict[str, Any]]]:
+    """Ticks, events and flushes in an irregular pattern (chunks close on size and on flush)."""
+    written = []
+    for start in range(0, 60, 7):
+        written += _write_ticks(log, range(start, min(start + 7, 60)))
+        log.event(T0_NS + start * TICK_NS, start * 0.01, record.EVENT_PHASE, "correct", f"block {start} ü")
+        written.append((record.EVENTS, T0_NS + start * TICK_NS,
+                        {"t_s": start * 0.01, "kind": "phase", "phase": "correct", "text": f"block {start} ü"}))
+        if start % 14 == 0:
+            log.flush()
+    return written
+
+
+@pytest.mark.parametrize("chunk_size", [1, 3000, 1 << 20])
+def test_fast_path_is_read_back_by_mcap_and_the_analysis(tmp_path: Path, chunk_size: int) -> None:
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    from analysis.load import load_log
+
+    with _open(tmp_path / "t.mcap", chunk_size=chunk_size) as log:
+        written = _write_session(log)
+        final = log.finish({"status": "finished"})
+    with final.open("rb") as f:
+        reader = make_reader(f)
+        stats = reader.get_summary().statistics
+        assert stats.message_count == len(written)
+        assert sum(stats.channel_message_counts.values()) == len(written)
+        assert stats.message_start_time == min(t for _, t, _ in written)
+        assert stats.message_end_time == max(t for _, t, _ in written)
+        assert _messages(reader) == written
+    assert _stream_messages(final) == written
+    # Every chunk's CRC and every message index entry: the index points at a message of its channel and time.
+    with final.open("rb") as f:
+        records = list(StreamReader(f, validate_crcs=True, emit_chunks=True).records)
+    chunks = [r for r in records if isinstance(r, Chunk)]
+    indexes = [r for r in records if isinstance(r, MessageIndex)]
+    assert len(chunks) == stats.chunk_count and indexes
+    entries = 0
+    by_chunk: dict[int, list[MessageIndex]] = {}
+    k = -1
+    for r in records:
+        if isinstance(r, Chunk):
+            k += 1
+        elif isinstance(r, MessageIndex):
+            by_chunk.setdefault(k, []).append(r)
+    for i, chunk in enumerate(chunks):
+        data = lz4.frame.decompress(chunk.data)
+        messages = list(breakup_chunk(chunk, validate_crc=True))
+        assert len(data) == chunk.uncompressed_size
+        for index in by_chunk[i]:
+            for log_time, offset in index.records:
+                channel_id, _seq, t = struct.unpack_from("<HIQ", data, offset + 9)
+                assert data[offset] == 0x05 and channel_id == index.channel_id and t == log_time
+                entries += 1
+        assert len(messages) == sum(len(ix.records) for ix in by_chunk[i])
+    assert entries == len(written)
+    loaded = load_log(final, topics=None)
+    assert loaded.n_messages == len(written) and not loaded.truncated
+    assert loaded.frame(record.LOOP_TIMING)["tick"].tolist() == list(range(60))
+
+
+def test_writer_process_writes_the_same_file(tmp_path: Path) -> None:
+    files = []
+    for name, opener in (("inline.mcap", _open), ("process.mcap", _open_process)):
+        with opener(tmp_path / name, chunk_size=2500) as log:
+            _write_session(log)
+            files.append(log.finish({"status": "finished", "finished_utc": "2024-01-01T00:00:00.000+00:00"}))
+    assert files[0].read_bytes() == files[1].read_bytes()
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_writer_process_checks_and_refusals(tmp_path: Path) -> None:
+    (tmp_path / "done.mcap").write_bytes(b"")
+    with pytest.raises(FileExistsError):
+        _open_process(tmp_path / "done.mcap")
+    with pytest.raises(ValueError, match="SHA-256"):
+        ProcessTrialLog(tmp_path / "t.mcap", trial_meta=TRIAL_META, protocol_json="{}", protocol_sha256=PROTOCOL_SHA)
+    log = _open_process(tmp_path / "t.mcap")
+    with pytest.raises(ValueError, match="/no/such/topic"):
+        log.write("/no/such/topic", T0_NS, {})
+    with pytest.raises(TypeError, match=record.FT_WRENCH):
+        log.write(record.FT_WRENCH, 1.5e18, {})  # type: ignore[arg-type]
+    final = log.finish({"status": "completed", "ticks": 0})
+    with pytest.raises(RuntimeError, match="closed"):
+        log.write(record.EVENTS, T0_NS, {})
+    assert log.abort("late") == final
+    assert _metadata(final)[record.META_OUTCOME]["status"] == "completed"
+
+
+def test_writer_process_keeps_the_data_of_an_exception(tmp_path: Path) -> None:
+    path = tmp_path / "t.mcap"
+    with pytest.raises(RuntimeError, match="boom"), _open_process(path) as log:
+        written = _write_ticks(log, range(3))
+        raise RuntimeError("boom")
+    outcome = _metadata(path)[record.META_OUTCOME]
+    assert outcome["status"] == "failed" and "RuntimeError: boom" in outcome["reason"] and outcome["ticks"] == "3"
+    with path.open("rb") as f:
+        assert _messages(make_reader(f)) == written
+
+
+KILLED_PARENT = """
+import os, sys
+from pathlib import Path
+from tests.test_log import _open_process, _write_ticks
+log = _open_process(Path(sys.argv[1]))
+_write_ticks(log, range(30))
+log.flush()
+_write_ticks(log, range(30, 31))  # pending in this process: lost with it
+os._exit(0)  # no finally, no atexit: the writer sees the pipe close
+"""
+
+
+def test_writer_process_outlives_a_killed_trial(tmp_path: Path) -> None:
+    path = tmp_path / "t.mcap"
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-c", KILLED_PARENT, str(path)], check=True, cwd=root, timeout=60)
+    part = tmp_path / "t.mcap.part"
+    for _ in range(100):  # the writer writes its open chunk once it sees the end of the pipe
+        got = _stream_messages(part) if part.exists() else []
+        if len(got) == 30 * (len(record.TOPICS) - 1):
+            break
+        time.sleep(0.1)
+    assert not path.exists()
+    assert len(got) == 30 * (len(record.TOPICS) - 1)
+    last_topic, last_msg = _tick(29)[-1]
+    assert got[-1] == (last_topic, T0_NS + 29 * TICK_NS, _plain(last_msg))
+
+
+def test_open_trial_log_chooses_the_writer(tmp_path: Path) -> None:
+    kw = {"trial_meta": TRIAL_META, "protocol_json": PROTOCOL_JSON, "protocol_sha256": PROTOCOL_SHA}
+    a = open_trial_log(tmp_path / "a.mcap", writer="inline", **kw)
+    b = open_trial_log(tmp_path / "b.mcap", writer="process", **kw)
+    assert isinstance(a, TrialLog) and isinstance(b, ProcessTrialLog)
+    a.abort("test")
+    b.abort("test")
+    with pytest.raises(ValueError, match="writer"):
+        open_trial_log(tmp_path / "c.mcap", writer="thread", **kw)

@@ -25,6 +25,7 @@ _ZERO7 = np.zeros(7)
 _ZERO7.flags.writeable = False
 _ZERO6 = np.zeros(6)
 _ZERO6.flags.writeable = False
+_ZEROS7 = (0.0,) * 7
 
 
 class JointLimitError(ValueError):
@@ -32,6 +33,9 @@ class JointLimitError(ValueError):
 
 
 class SimArm:
+    """The state is kept as lists of 7 floats and converted to arrays at the `Arm` boundary: seven
+    scalars per joint-space operation do not pay for numpy's per-call overhead (this runs every tick)."""
+
     n_joints = kin.N_JOINTS
 
     def __init__(
@@ -51,21 +55,27 @@ class SimArm:
         self._clock = clock
         self.tool_offset_m = float(tool_offset_m)
         self.speed_cap_rad_s = np.minimum(kin.JOINT_SPEED_LIMITS_RAD_S, max_joint_speed_rad_s)
+        self._cap = self.speed_cap_rad_s.tolist()
         self._stiffness = float(joint_stiffness_nm_per_rad)
-        self._offsets = np.zeros(7) if calibration_offsets_rad is None else np.asarray(calibration_offsets_rad, float)
-        self._q_target = (kin.HOME_Q_RAD if q0_rad is None else np.asarray(q0_rad, float)).copy()
-        self._qd_cmd = np.zeros(7)
-        self._position_goal: np.ndarray | None = None
+        offsets = np.zeros(7) if calibration_offsets_rad is None else np.asarray(calibration_offsets_rad, float)
+        self._offsets = offsets.tolist()
+        q0 = kin.HOME_Q_RAD if q0_rad is None else np.asarray(q0_rad, float)
+        self._q_target: list[float] = q0.tolist()
+        self._qd_cmd: list[float] = list(_ZEROS7)
+        self._position_goal: list[float] | None = None
         self._t_ns = clock.now_ns()
-        self._qd_actual = np.zeros(7)
+        self._qd_actual: list[float] = list(_ZEROS7)
         self.gripper_closed_fraction = 0.0
-        self._wrench = _ZERO6  # [F; τ] on the tool point (base frame), set by the world
+        self._wrench: np.ndarray | None = _ZERO6  # [F; τ] on the tool point (base frame), set by the world
+        self._wrench_l: list[float] | None = None  # its values, None when all zero
         self._wrench_version = 0
         self.stopped = False
         self.commands_sent = 0
         self._true_key: tuple[int, int] | None = None
-        self._deflection_value = _ZERO7
-        self._true_pose = np.eye(4)
+        self._deflection_value: list[float] = list(_ZEROS7)
+        self._true_cols: list = [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)]
+        self._true_p: list[float] = [0.0, 0.0, 0.0]
+        self._true_pose: np.ndarray | None = None  # built from the scalars when asked for
 
     # -- integration --------------------------------------------------------------------------
     def _advance(self) -> None:
@@ -74,15 +84,21 @@ class SimArm:
         self._t_ns = now
         if dt <= 0.0:
             return
-        if self._position_goal is not None:  # move toward the target at most at the speed cap
-            step = np.clip(self._position_goal - self._q_target, -self.speed_cap_rad_s * dt, self.speed_cap_rad_s * dt)
-            self._qd_actual = step / dt
+        q = self._q_target
+        goal = self._position_goal
+        if goal is not None:  # move toward the target at most at the speed cap
+            step = []
+            for g, qi, cap in zip(goal, q, self._cap, strict=True):
+                lim = cap * dt
+                e = g - qi
+                step.append(lim if e > lim else (-lim if e < -lim else e))
+            self._qd_actual = [v / dt for v in step]
         else:
             self._qd_actual = self._qd_cmd
-            step = self._qd_cmd * dt
-        self._q_target = self._q_target + step
+            step = [v * dt for v in self._qd_cmd]
+        self._q_target = [qi + v for qi, v in zip(q, step, strict=True)]
 
-    def _deflection(self) -> np.ndarray:
+    def _deflection(self) -> list[float]:
         self._update_true_kinematics()
         return self._deflection_value
 
@@ -95,60 +111,85 @@ class SimArm:
         key = (self._t_ns, self._wrench_version)
         if key == self._true_key:
             return
-        q_true = self._q_target + self._offsets + self._deflection_value
-        if self._stiffness == 0.0:
-            self._true_pose = kin.forward_kinematics(q_true, self.tool_offset_m)
-        else:
-            self._true_pose, jac = kin.kinematics(q_true, self.tool_offset_m)
-            w = self._wrench
-            self._deflection_value = jac.T @ w / self._stiffness if w.any() else _ZERO7
+        q_true = [qt + off + d for qt, off, d in zip(self._q_target, self._offsets, self._deflection_value,
+                                                       strict=True)]  # fmt: skip
+        axes, origins, cols, p = kin._chain_scalar(q_true, self.tool_offset_m)
+        self._true_cols, self._true_p, self._true_pose = cols, p, None
+        if self._stiffness != 0.0:
+            w = self._wrench_l
+            if w is None:
+                self._deflection_value = list(_ZEROS7)
+            else:
+                k = self._stiffness
+                w0, w1, w2, w3, w4, w5 = w
+                if w0 == w1 == w2 == 0.0:  # a pure torque (the world's): Jᵀw needs only the joint axes
+                    self._deflection_value = [(a0 * w3 + a1 * w4 + a2 * w5) / k for a0, a1, a2 in axes]
+                else:
+                    self._deflection_value = [
+                        (c0 * w0 + c1 * w1 + c2 * w2 + c3 * w3 + c4 * w4 + c5 * w5) / k
+                        for c0, c1, c2, c3, c4, c5 in kin._jacobian_columns(axes, origins, p)
+                    ]  # Jᵀw / K
         self._true_key = key
 
     @property
     def external_wrench_in_base(self) -> np.ndarray:
+        if self._wrench is None:  # set by _set_external_torque: made when asked for
+            self._wrench = _ZERO6 if self._wrench_l is None else np.array(self._wrench_l)
         return self._wrench
 
     @external_wrench_in_base.setter
     def external_wrench_in_base(self, wrench: np.ndarray) -> None:
         self._wrench = wrench
+        values = np.asarray(wrench, dtype=float).tolist()
+        self._wrench_l = values if any(values) else None
+        self._wrench_version += 1
+
+    def _set_external_torque(self, m0: float, m1: float, m2: float) -> None:
+        """external_wrench_in_base = [0, 0, 0, m0, m1, m2] without making the array (the world, every tick)."""
+        self._wrench = None
+        self._wrench_l = [0.0, 0.0, 0.0, m0, m1, m2] if (m0 or m1 or m2) else None
         self._wrench_version += 1
 
     # -- Arm ----------------------------------------------------------------------------------
     def read_state(self) -> JointState:
         self._advance()
-        q = self._q_target + self._deflection()
-        return JointState(q_rad=q, qd_rad_s=self._qd_actual.copy(), t_mono_ns=self._t_ns)
+        d = self._deflection()
+        q = np.array([qt + di for qt, di in zip(self._q_target, d, strict=True)])
+        return JointState(q_rad=q, qd_rad_s=np.array(self._qd_actual), t_mono_ns=self._t_ns)
 
-    def _check_speed(self, qd: np.ndarray) -> None:
-        over = np.flatnonzero(np.abs(qd) > self.speed_cap_rad_s + 1e-12)
-        if over.size:
-            j = int(over[0])
-            raise JointLimitError(
-                f"joint {j + 1} speed {math.degrees(qd[j]):.1f}°/s exceeds the cap "
-                f"{math.degrees(self.speed_cap_rad_s[j]):.1f}°/s; command not sent"
-            )
+    def _check_speed(self, qd: list[float]) -> None:
+        for j, (v, cap) in enumerate(zip(qd, self._cap, strict=True)):
+            if abs(v) > cap + 1e-12:
+                raise JointLimitError(
+                    f"joint {j + 1} speed {math.degrees(v):.1f}°/s exceeds the cap "
+                    f"{math.degrees(cap):.1f}°/s; command not sent"
+                )
 
     def send_joint_velocities(self, qd_rad_s: np.ndarray) -> None:
         qd = np.asarray(qd_rad_s, dtype=float)
-        if qd.shape != (7,) or not math.isfinite(float(qd.sum())):
+        values = qd.tolist()
+        if qd.shape != (7,) or not math.isfinite(sum(values)):
             raise ValueError(f"joint velocity command must be 7 finite values, got {qd_rad_s!r}")
-        self._check_speed(qd)
+        self._check_speed(values)
         self._advance()
         self._position_goal = None
-        self._qd_cmd = qd.copy()
+        self._qd_cmd = values
         self.stopped = False
         self.commands_sent += 1
 
     def send_joint_positions(self, q_rad: np.ndarray) -> None:
         q = np.asarray(q_rad, dtype=float)
-        if q.shape != (7,) or not math.isfinite(float(q.sum())):
+        values = q.tolist()
+        if q.shape != (7,) or not math.isfinite(sum(values)):
             raise ValueError(f"joint position command must be 7 finite values, got {q_rad!r}")
-        try:
-            kin.check_joint_limits(q)
-        except ValueError as exc:
-            raise JointLimitError(f"{exc}; command not sent") from None
+        for j, hi in kin._LIMITED_JOINTS:  # kin.check_joint_limits, on the list already made
+            if abs(values[j]) > hi:
+                try:
+                    kin.check_joint_limits(q)
+                except ValueError as exc:
+                    raise JointLimitError(f"{exc}; command not sent") from None
         self._advance()
-        self._position_goal = q.copy()
+        self._position_goal = values
         self.stopped = False
         self.commands_sent += 1
 
@@ -159,9 +200,9 @@ class SimArm:
 
     def stop(self) -> None:
         self._advance()
-        self._qd_cmd = np.zeros(7)
+        self._qd_cmd = list(_ZEROS7)
         self._position_goal = None
-        self._qd_actual = np.zeros(7)
+        self._qd_actual = list(_ZEROS7)
         self.stopped = True
 
     def close(self) -> None:
@@ -172,4 +213,12 @@ class SimArm:
         """Base → tool transform of the real arm (true joint angles, deflection included)."""
         self._advance()
         self._update_true_kinematics()
+        if self._true_pose is None:
+            self._true_pose = kin._transform_from_scalars(self._true_cols, self._true_p)
         return self._true_pose
+
+    def _true_tool_pose_scalars(self) -> tuple[list, list[float]]:
+        """`true_tool_pose` as the rotation's columns [x, y, z] (3-tuples) and the position (no array)."""
+        self._advance()
+        self._update_true_kinematics()
+        return self._true_cols, self._true_p

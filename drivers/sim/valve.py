@@ -124,19 +124,26 @@ def gripper_torque(
     _check_finite(theta=theta, n1=n1, n2=n2)
     _check_positive(k=k, r_g=r_g, r_v=r_v)
     px, py, pz = p_g if p_g is _ZERO3 else _vec3("p_g", p_g)
+    return np.array(_gripper_torque_scalars(theta, n1, n2, k, r_g, r_v, px, py, pz))
+
+
+def _gripper_torque_scalars(
+    theta: float, n1: float, n2: float, k: float, r_g: float, r_v: float, px: float, py: float, pz: float
+) -> tuple[float, float, float]:
+    """`gripper_torque` unchecked, as 3 floats (the simulated world's per-tick call)."""
     xg0, xg1, xg2, yg0, yg1, yg2, _, _, _ = _frame_scalars(n1, n2)
     c, s = math.cos(theta), math.sin(theta)
     g0, g1, g2 = r_g * (c * xg0 + s * yg0), r_g * (c * xg1 + s * yg1), r_g * (c * xg2 + s * yg2)
     a = math.atan2(g1, g0)  # α*, eq. 10 (same as equilibrium_valve_angle, without re-checking)
     v0, v1 = r_v * math.cos(a), r_v * math.sin(a)
-    tau = [0.0, 0.0, 0.0]
+    t0 = t1 = t2 = 0.0
     for sign in (1.0, -1.0):  # the + and − contact pairs, eqs. 5 and 7
-        cg = (sign * g0 + px, sign * g1 + py, sign * g2 + pz)  # eq. 4
-        f = (k * (cg[0] - sign * v0), k * (cg[1] - sign * v1), k * cg[2])  # eqs. 11–12
-        tau[0] += cg[1] * f[2] - cg[2] * f[1]  # eq. 13
-        tau[1] += cg[2] * f[0] - cg[0] * f[2]
-        tau[2] += cg[0] * f[1] - cg[1] * f[0]
-    return np.array(tau)
+        cg0, cg1, cg2 = sign * g0 + px, sign * g1 + py, sign * g2 + pz  # eq. 4
+        f0, f1, f2 = k * (cg0 - sign * v0), k * (cg1 - sign * v1), k * cg2  # eqs. 11–12
+        t0 += cg1 * f2 - cg2 * f1  # eq. 13
+        t1 += cg2 * f0 - cg0 * f2
+        t2 += cg0 * f1 - cg1 * f0
+    return t0, t1, t2
 
 
 def torque_on_gripper(
@@ -153,12 +160,16 @@ def spin_angle(rotation_gripper_in_valve: np.ndarray) -> tuple[float, float, flo
     n comes from R's third column (as in the paper's hardware section); θ is the angle of R's x
     axis about z_G from the model's x_G(n) of eq. 2, so R = R_G(n)·Rz(θ).
     """
-    r = np.asarray(rotation_gripper_in_valve, dtype=float)
-    z0, z1, z2 = float(r[0, 2]), float(r[1, 2]), float(r[2, 2])
+    rows = np.asarray(rotation_gripper_in_valve, dtype=float).tolist()
+    a, b, c = rows[0], rows[1], rows[2]
+    return _spin_angle_scalars(a[0], b[0], c[0], a[2], b[2], c[2])
+
+
+def _spin_angle_scalars(x0: float, x1: float, x2: float, z0: float, z1: float, z2: float) -> tuple[float, float, float]:
+    """`spin_angle` from R's first (x) and third (z) columns as scalars."""
     if not z2 > 0.0:
         raise ValueError(f"gripper axis z_G·z_V = {z2:.3g}: must be > 0 (gripper facing the valve)")
     n1, n2 = z0 / z2, z1 / z2
     xg0, xg1, xg2, yg0, yg1, yg2, _, _, _ = _frame_scalars(n1, n2)
-    x0, x1, x2 = float(r[0, 0]), float(r[1, 0]), float(r[2, 0])
     theta = math.atan2(x0 * yg0 + x1 * yg1 + x2 * yg2, x0 * xg0 + x1 * xg1 + x2 * xg2)
     return n1, n2, theta

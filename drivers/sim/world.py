@@ -7,22 +7,24 @@ ATI Mini40's noise, bias and saturation from a seeded generator: a run is reprod
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
-from drivers import kinematics as kin
 from drivers.base import STATUS_OK, SensorHealth, WrenchSample
 from drivers.clock import Clock
 from drivers.sim.arm import SimArm
-from drivers.sim.valve import gripper_torque, spin_angle
+from drivers.sim.valve import _gripper_torque_scalars, _spin_angle_scalars, gripper_torque
 from drivers.wrench import SensorMountFrame, valve_to_sensor
 
 # RDT status bit for saturation / A/D error (hardware.md §2), reused so the runner's checks agree.
 STATUS_SATURATED = 0x80020000
 _FT_INTERNAL_RATE_HZ = 7000
+_NOISE_BLOCK = 1024  # rows of sensor noise drawn at a time
+_ZERO3 = (0.0, 0.0, 0.0)
 _NO_WRENCH = np.zeros(6)
 _NO_WRENCH.flags.writeable = False
 
@@ -52,15 +54,31 @@ class SpringContact:
 
     def __init__(self, params: ContactParams) -> None:
         self.params = params
+        c = params
+        # The world's scalar path (`_wrench_scalars`) skips gripper_torque's checks once these passed.
+        self._valid = all(math.isfinite(v) and v > 0.0 for v in (c.k_n_per_m, c.r_g_m, c.r_v_m))
 
     def wrench_on_valve(self, theta: float, n1: float, n2: float, p_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = self.params
         tau = gripper_torque(theta, n1, n2, k=c.k_n_per_m, r_g=c.r_g_m, r_v=c.r_v_m, p_g=p_g)  # eq. 13
         return 2.0 * c.k_n_per_m * p_g, tau  # f⁺ + f⁻ (eqs. 11–12), τ_G
 
+    def _wrench_scalars(self, theta: float, n1: float, n2: float, p_g: tuple[float, float, float]):
+        """`wrench_on_valve` as two 3-tuples; None where the checked path must run (it raises)."""
+        px, py, pz = p_g
+        if not (self._valid and math.isfinite(theta + n1 + n2 + px + py + pz)):
+            return None
+        c = self.params
+        k2 = 2.0 * c.k_n_per_m
+        tau = _gripper_torque_scalars(theta, n1, n2, c.k_n_per_m, c.r_g_m, c.r_v_m, px, py, pz)  # eq. 13
+        return (k2 * px, k2 * py, k2 * pz), tau  # f⁺ + f⁻ (eqs. 11–12), τ_G
+
 
 class ValveWorld:
-    """Contact between the simulated gripper and a freely turning valve."""
+    """Contact between the simulated gripper and a freely turning valve.
+
+    `t_valve_in_base` may be replaced, not changed in place: its scalars are cached per array.
+    """
 
     def __init__(
         self,
@@ -77,26 +95,60 @@ class ValveWorld:
         self.model: ContactModel = model if model is not None else SpringContact(contact)
         self.mount = mount
         self.in_contact = False
-        self._grasp_point: np.ndarray | None = None  # where the closing fingers centred the valve, in {V}
+        self._grasp_point: tuple[float, float, float] | None = None  # where the fingers centred the valve, in {V}
+        self._valve_src: np.ndarray | None = None
+        self._valve_rows: list[list[float]] = []
+
+    def _valve(self) -> list[list[float]]:
+        if self._valve_src is not self.t_valve_in_base:
+            self._valve_rows = self.t_valve_in_base.tolist()[:3]
+            self._valve_src = self.t_valve_in_base
+        return self._valve_rows
 
     def wrench_on_valve(self) -> tuple[np.ndarray, np.ndarray]:
         """(F, τ) the gripper applies to the valve, in {V}, τ about the valve origin."""
-        if self.arm.gripper_closed_fraction < 0.5:
+        force, tau = self._wrench_scalars()
+        return np.array(force), np.array(tau)
+
+    def _wrench_scalars(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """`wrench_on_valve` as two 3-tuples (the per-tick path: no array is made)."""
+        arm = self.arm
+        if arm.gripper_closed_fraction < 0.5:
             self._grasp_point = None
             self._set_contact(False)
-            return np.zeros(3), np.zeros(3)
-        t_gv = kin.gripper_in_valve(self.arm.true_tool_pose(), self.t_valve_in_base)
+            return _ZERO3, _ZERO3
+        # T_G^V = (T_V^R)⁻¹ T_G^R in scalars (kin.gripper_in_valve): R_Vᵀ R_G and R_Vᵀ (p − o_V)
+        ((x0, x1, x2), _, (z0, z1, z2)), (px, py, pz) = arm._true_tool_pose_scalars()
+        (r00, r01, r02, v0), (r10, r11, r12, v1), (r20, r21, r22, v2) = self._valve()
+        dx, dy, dz = px - v0, py - v1, pz - v2
+        p = (r00 * dx + r10 * dy + r20 * dz, r01 * dx + r11 * dy + r21 * dz, r02 * dx + r12 * dy + r22 * dz)
         if self._grasp_point is None:
             # Closing fingers centre the valve between them: the valve's mount takes up a small
             # position error (as from a kinematic calibration error), so the grasp point is the origin.
-            self._grasp_point = t_gv[:3, 3].copy()
-        p_g = t_gv[:3, 3] - self._grasp_point
-        if float(np.linalg.norm(self._grasp_point)) > self.contact.capture_radius_m or t_gv[2, 2] <= 0.0:
+            self._grasp_point = p
+        grasp = self._grasp_point
+        p_g = (p[0] - grasp[0], p[1] - grasp[1], p[2] - grasp[2])
+        g22 = r02 * z0 + r12 * z1 + r22 * z2
+        if math.sqrt(grasp[0] ** 2 + grasp[1] ** 2 + grasp[2] ** 2) > self.contact.capture_radius_m or g22 <= 0.0:
             self._set_contact(False)  # the fingers missed the valve
-            return np.zeros(3), np.zeros(3)
-        n1, n2, theta = spin_angle(t_gv[:3, :3])
-        force, tau = self.model.wrench_on_valve(theta, n1, n2, p_g)
-        self._set_contact(True, force, tau, p_g)
+            return _ZERO3, _ZERO3
+        n1, n2, theta = _spin_angle_scalars(
+            r00 * x0 + r10 * x1 + r20 * x2, r01 * x0 + r11 * x1 + r21 * x2, r02 * x0 + r12 * x1 + r22 * x2,
+            r00 * z0 + r10 * z1 + r20 * z2, r01 * z0 + r11 * z1 + r21 * z2, g22,
+        )  # fmt: skip
+        model = self.model
+        fast = model._wrench_scalars(theta, n1, n2, p_g) if type(model) is SpringContact else None
+        if fast is not None:
+            force, tau = fast
+        else:
+            f, t = model.wrench_on_valve(theta, n1, n2, np.array(p_g))
+            force = tuple(np.asarray(f, dtype=float).tolist())
+            tau = tuple(np.asarray(t, dtype=float).tolist())
+        self.in_contact = True
+        t0, t1, t2 = tau  # the arm takes −τ (in the base frame) on the gripper: see _set_contact
+        arm._set_external_torque(
+            r00 * -t0 + r01 * -t1 + r02 * -t2, r10 * -t0 + r11 * -t1 + r12 * -t2, r20 * -t0 + r21 * -t1 + r22 * -t2
+        )
         return force, tau
 
     def _set_contact(self, on: bool, force=None, tau=None, p_g=None) -> None:
@@ -163,6 +215,8 @@ class SimWrenchSensor:
         self._sigma = np.array([n.force_sigma_n] * 3 + [n.torque_sigma_nm] * 3)
         self._limit = [float(n.saturation_force_n)] * 3 + [float(n.saturation_torque_nm)] * 3
         self.saturated_samples = 0
+        self._noise_rows: list[list[float]] = []  # drawn ahead in blocks; the same stream as one draw per read
+        self._noise_next = 0
 
     def _sample_times(self, now: int) -> list[int]:
         if self._rate_hz <= 0.0:
@@ -177,10 +231,11 @@ class SimWrenchSensor:
         # Scalars: six values per sample do not pay for numpy's per-call overhead.
         value = [c + b + e for c, b, e in zip(clean, self._bias, noise, strict=True)]
         saturated = False
-        for i, lim in enumerate(self._limit):
-            if value[i] >= lim or value[i] <= -lim:
-                saturated = True
-                value[i] = lim if value[i] > 0 else -lim
+        if max(map(abs, value[:3])) >= self._limit[0] or max(map(abs, value[3:])) >= self._limit[3]:
+            for i, lim in enumerate(self._limit):
+                if value[i] >= lim or value[i] <= -lim:
+                    saturated = True
+                    value[i] = lim if value[i] > 0 else -lim
         if saturated:
             self.saturated_samples += 1
         self._seq += 1
@@ -198,13 +253,33 @@ class SimWrenchSensor:
         times = self._sample_times(now)
         if not times:
             return
-        force, torque = self._world.sensor_reading()  # the pose does not change between two reads
-        clean = [*force.tolist(), *torque.tolist()]
-        noise = (self._rng.normal(0.0, 1.0, (len(times), 6)) * self._sigma).tolist()
+        world = self._world  # the pose does not change between two reads
+        if type(world) is ValveWorld and "sensor_reading" not in world.__dict__ and world.mount.is_identity:
+            force_s, torque_s = world._wrench_scalars()  # = sensor_reading(), without the arrays
+            clean = [*force_s, *torque_s]
+        else:  # another world, a mounted sensor, or a sensor_reading replaced (tests inject faults there)
+            force, torque = world.sensor_reading()
+            clean = [*force.tolist(), *torque.tolist()]
+        noise = self._noise_block(len(times))
         for t_ns, e in zip(times, noise, strict=True):
             self._buffer.append(self._make(t_ns, clean, e))
         self._latest = self._buffer[-1]
         self._last_t_ns = times[-1]
+
+    def _noise_block(self, n: int) -> list[list[float]]:
+        """The next n rows of σ-scaled normal noise. Drawn _NOISE_BLOCK rows at a time: numpy's
+        Generator yields the same values in the same order however the draws are split, so this is
+        the stream one draw of n rows per read gave, at a fraction of the per-call cost."""
+        i = self._noise_next
+        if i + n <= len(self._noise_rows):
+            self._noise_next = i + n
+            return self._noise_rows[i : i + n]
+        out = self._noise_rows[i:]
+        need = n - len(out)
+        block = max(_NOISE_BLOCK, need)
+        self._noise_rows = (self._rng.normal(0.0, 1.0, (block, 6)) * self._sigma).tolist()
+        self._noise_next = need
+        return out + self._noise_rows[:need]
 
     # -- WrenchSensor -------------------------------------------------------------------------
     def latest(self) -> WrenchSample | None:
