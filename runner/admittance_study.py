@@ -96,7 +96,8 @@ def compare(
 
 def case_table(runs: Sequence[Run], noise_nm: float) -> list[dict[str, object]]:
     """One row per case at one noise level: both policies side by side and the speed-up."""
-    by = {(r.policy, r.case): r for r in runs if math.isclose(r.noise_nm, noise_nm, abs_tol=1e-12)}
+    # keyed by trial id: a case repeats at every valve position (the hardware grid)
+    by = {(r.policy, r.trial_id): r for r in runs if math.isclose(r.noise_nm, noise_nm, abs_tol=1e-12)}
     rows = []
     for case in sorted({c for _, c in by}):
         c, a = by.get(("constant", case)), by.get(("rate-limited", case))

@@ -87,25 +87,7 @@ def angular_velocity_in_valve(n: Sequence[float], tau: Sequence[float], beta: fl
     """
     n1, n2 = _n(n)
     t0, t1, t2 = _tau(tau).tolist()
-    b = _beta(beta)
-    s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
-    z = (n1 / s, n2 / s, 1.0 / s)
-    zd = (-b * (t1 * z[2] - t2 * z[1]), -b * (t2 * z[0] - t0 * z[2]), -b * (t0 * z[1] - t1 * z[0]))  # eq. 14
-    # ỹ = z × x_V = (0, z3, −z2); its rate (ż × x_V) = (0, ż3, −ż2)                            (eq. 15)
-    norm = math.hypot(z[2], z[1])
-    y = (0.0, z[2] / norm, -z[1] / norm)
-    ytd = (0.0, zd[2], -zd[1])
-    proj = y[1] * ytd[1] + y[2] * ytd[2]
-    yd = (0.0, (ytd[1] - y[1] * proj) / norm, (ytd[2] - y[2] * proj) / norm)
-    x = _cross(y, z)
-    xd = tuple(a + b_ for a, b_ in zip(_cross(yd, z), _cross(y, zd), strict=True))  # eq. 16
-    w = [0.0, 0.0, 0.0]
-    for r, rd in ((x, xd), (y, yd), (z, zd)):  # eqs. 17–18
-        c = _cross(r, rd)
-        w[0] += 0.5 * c[0]
-        w[1] += 0.5 * c[1]
-        w[2] += 0.5 * c[2]
-    return np.array(w)
+    return np.array(_omega_in_valve(n1, n2, t0, t1, t2, _beta(beta)))
 
 
 def _cross(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
@@ -229,14 +211,95 @@ def haptic_step(
 
     n comes from FK (eq. 29, the paper's hardware route), so kinematic error reaches the law as
     it does on the robot; τ is projected by eq. 30 before it enters eq. 14.
+
+    Written in scalars from the kinematic chain to the eq. 20 solve (the functions above, unrolled):
+    this runs every control tick, where numpy's per-call overhead on 3-vectors would dominate.
+    `_haptic_step_reference` is the same step through the public functions (tests/test_bench.py).
     """
+    b = _beta(beta)
+    t0, t1, _ = _tau_scalars(torque_in_valve_nm)  # τ_z is dropped (eq. 30)
+    (x0, x1, x2), (y0, y1, y2), (z0, z1, z2), (px, py, pz), cols = _tool_and_jacobian(q_rad, tool_offset_m)
+    (r00, r01, r02, v0), (r10, r11, r12, v1), (r20, r21, r22, v2) = t_valve_in_base.tolist()[:3]
+    # eq. 29: T_G^V = (T_V^R)⁻¹ T_G^R, i.e. R_Vᵀ R_G and R_Vᵀ (p − o_V)
+    g00, g10, g20 = r00 * x0 + r10 * x1 + r20 * x2, r01 * x0 + r11 * x1 + r21 * x2, r02 * x0 + r12 * x1 + r22 * x2
+    g01, g11, g21 = r00 * y0 + r10 * y1 + r20 * y2, r01 * y0 + r11 * y1 + r21 * y2, r02 * y0 + r12 * y1 + r22 * y2
+    g02, g12, g22 = r00 * z0 + r10 * z1 + r20 * z2, r01 * z0 + r11 * z1 + r21 * z2, r02 * z0 + r12 * z1 + r22 * z2
+    dx, dy, dz = px - v0, py - v1, pz - v2
+    t_gv = np.array([
+        [g00, g01, g02, r00 * dx + r10 * dy + r20 * dz],
+        [g10, g11, g12, r01 * dx + r11 * dy + r21 * dz],
+        [g20, g21, g22, r02 * dx + r12 * dy + r22 * dz],
+        [0.0, 0.0, 0.0, 1.0],
+    ])  # fmt: skip
+    if not g22 > 1e-9:
+        raise ValueError(f"tool axis has z_V component {g22:.3g}: the gripper does not face the valve")
+    n1, n2 = g02 / g22, g12 / g22  # eq. 1, hardware section (kin.misalignment_from_rotation)
+    w0, w1, w2 = _omega_in_valve(n1, n2, t0, t1, 0.0, b)  # eqs. 14–18 on the eq. 30 projection
+    omega_r = (r00 * w0 + r01 * w1 + r02 * w2, r10 * w0 + r11 * w1 + r12 * w2, r20 * w0 + r21 * w1 + r22 * w2)  # eq. 19
+    qd = kin.joint_velocities_scalar(cols, omega_r, spin_rate)  # eq. 20
+    nd1, nd2 = _n_dot(n1, n2, t0, t1, 0.0, b)
+    return HapticStep((n1, n2), np.array((t0, t1, 0.0)), np.array(omega_r), qd, 0.5 * (n1 * n1 + n2 * n2),
+                      n1 * nd1 + n2 * nd2, t_gv)  # fmt: skip
+
+
+def _tool_and_jacobian(q_rad: np.ndarray, tool_offset_m: float):
+    cols, p, jac = kin.kinematics_scalar(q_rad, tool_offset_m)
+    return cols[0], cols[1], cols[2], p, jac
+
+
+def _tau_scalars(tau: Sequence[float]) -> tuple[float, float, float]:
+    if type(tau) is np.ndarray and tau.shape == (3,):
+        t0, t1, t2 = tau.tolist()
+    else:
+        t0, t1, t2 = _tau(tau).tolist()
+    if not math.isfinite(t0 + t1 + t2):
+        raise ValueError(f"tau must be finite, got {np.asarray(tau)}")
+    return t0, t1, t2
+
+
+def _omega_in_valve(n1: float, n2: float, t0: float, t1: float, t2: float, b: float) -> tuple[float, float, float]:
+    """Ω^∨ of `angular_velocity_in_valve`, unchecked, as 3 floats."""
+    s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    z = (n1 / s, n2 / s, 1.0 / s)
+    zd = (-b * (t1 * z[2] - t2 * z[1]), -b * (t2 * z[0] - t0 * z[2]), -b * (t0 * z[1] - t1 * z[0]))  # eq. 14
+    norm = math.hypot(z[2], z[1])
+    y = (0.0, z[2] / norm, -z[1] / norm)
+    ytd = (0.0, zd[2], -zd[1])
+    proj = y[1] * ytd[1] + y[2] * ytd[2]
+    yd = (0.0, (ytd[1] - y[1] * proj) / norm, (ytd[2] - y[2] * proj) / norm)  # eq. 15
+    x = _cross(y, z)
+    a, c = _cross(yd, z), _cross(y, zd)
+    xd = (a[0] + c[0], a[1] + c[1], a[2] + c[2])  # eq. 16
+    w0 = w1 = w2 = 0.0
+    for r, rd in ((x, xd), (y, yd), (z, zd)):  # eqs. 17–18
+        c = _cross(r, rd)
+        w0 += 0.5 * c[0]
+        w1 += 0.5 * c[1]
+        w2 += 0.5 * c[2]
+    return w0, w1, w2
+
+
+def _n_dot(n1: float, n2: float, t0: float, t1: float, t2: float, b: float) -> tuple[float, float]:
+    """ṅ of `misalignment_rate`, unchecked."""
+    s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    z0, z1, z2 = n1 / s, n2 / s, 1.0 / s
+    zd0 = -b * (t1 * z2 - t2 * z1)
+    zd1 = -b * (t2 * z0 - t0 * z2)
+    zd2 = -b * (t0 * z1 - t1 * z0)
+    return (zd0 * z2 - z0 * zd2) / (z2 * z2), (zd1 * z2 - z1 * zd2) / (z2 * z2)
+
+
+def _haptic_step_reference(
+    q_rad: np.ndarray, torque_in_valve_nm: np.ndarray, t_valve_in_base: np.ndarray, *, beta: float,
+    spin_rate: float, tool_offset_m: float,
+) -> HapticStep:  # fmt: skip
+    """The control step through the public, checked functions (what `haptic_step` unrolls)."""
     tool, jac = kin.kinematics(q_rad, tool_offset_m)
     t_gv = kin.gripper_in_valve(tool, t_valve_in_base)  # eq. 29
     n = kin.misalignment_from_rotation(t_gv[:3, :3])
-    t = _tau(torque_in_valve_nm)
-    tau = np.array([t[0], t[1], 0.0])  # eq. 30
+    tau = project_torque(torque_in_valve_nm)  # eq. 30
     omega_v = angular_velocity_in_valve(n, tau, beta)  # eqs. 14–18
-    omega_r = t_valve_in_base[:3, :3] @ omega_v  # eq. 19
+    omega_r = angular_velocity_in_base(omega_v, t_valve_in_base[:3, :3])  # eq. 19
     qd = kin.joint_velocities(q_rad, omega_r, spin_rate, tool_offset_m, jacobian=jac)  # eq. 20
     n_dot = misalignment_rate(n, tau, beta)
     return HapticStep(n, tau, omega_r, qd, lyapunov(n), lyapunov_rate(n, n_dot), t_gv)
@@ -260,6 +323,10 @@ class ConstantAdmittance:
         _radius("tau_xy_filtered_nm", tau_xy_filtered_nm)
         return _rate_clamp(self.beta0, tau_xy_nm, self.max_rate_rad_s)
 
+    def limit(self, beta: float, rate_per_beta: float) -> float:
+        """β after the exact rate bound, given ‖τ × z_G‖ = |ż_G|/β for this tick (rad/s per unit β)."""
+        return _exact_clamp(beta, rate_per_beta, self.max_rate_rad_s)
+
 
 class RateLimitedAdmittance:
     """A state-dependent β(τ): hold the correction rate at its early peak as the torque shrinks.
@@ -282,6 +349,7 @@ class RateLimitedAdmittance:
             raise ValueError(f"beta_max ({beta_max}) must be >= beta ({beta})")
         self.max_rate_rad_s = _positive("max_rate_rad_s", max_rate_rad_s)
         self.tau_ref_nm = 0.0
+        self.rate_ref_rad_s = 0.0
 
     def beta(self, tau_xy_nm: float, tau_xy_filtered_nm: float) -> float:
         raw = _radius("tau_xy_nm", tau_xy_nm)
@@ -290,6 +358,18 @@ class RateLimitedAdmittance:
         scale = max(filtered, raw)
         beta = self.beta_max if scale <= 0.0 else min(self.beta_max, self.beta0 * max(1.0, self.tau_ref_nm / scale))
         return _rate_clamp(beta, raw, self.max_rate_rad_s)
+
+    def limit(self, beta: float, rate_per_beta: float) -> float:
+        """β after the exact rate bounds, given ‖τ × z_G‖ = |ż_G|/β for this tick.
+
+        The rate never exceeds the largest rate the constant law would have had so far on this
+        trajectory (β0·max‖τ × z_G‖), nor the safety limit; β never drops below β0 for it.
+        """
+        per = _radius("rate_per_beta", rate_per_beta)
+        self.rate_ref_rad_s = max(self.rate_ref_rad_s, self.beta0 * per)
+        if beta * per > self.rate_ref_rad_s:
+            beta = max(self.beta0, self.rate_ref_rad_s / per)
+        return _exact_clamp(beta, per, self.max_rate_rad_s)
 
 
 def make_admittance(
@@ -317,6 +397,12 @@ def _rate_clamp(beta: float, tau_xy_nm: float, max_rate_rad_s: float) -> float:
     # |ż_G| = β‖τ × z_G‖ ≤ β‖τ_xy‖ (τ_z = 0 after eq. 30), so this β keeps the rate within the limit.
     if tau_xy_nm * beta > max_rate_rad_s:
         return max_rate_rad_s / tau_xy_nm
+    return beta
+
+
+def _exact_clamp(beta: float, rate_per_beta: float, max_rate_rad_s: float) -> float:
+    if rate_per_beta * beta > max_rate_rad_s:
+        return max_rate_rad_s / rate_per_beta
     return beta
 
 

@@ -33,7 +33,7 @@ from protocols import record
 from protocols.schema import Protocol, Trial
 from runner.control import correction_rate, haptic_step, make_admittance
 from runner.filters import LowPass
-from runner.log import TrialLog
+from runner.log import ProcessTrialLog, TrialLog
 from runner.loop import FixedRateLoop, Tick
 from runner.operator import Answer
 from runner.safety import SafetyLimits, SafetyMonitor
@@ -79,7 +79,7 @@ class TrialSetup:
     arm: Arm
     sensor: WrenchSensor
     clock: Clock
-    log: TrialLog
+    log: TrialLog | ProcessTrialLog
     t_valve_in_base: np.ndarray
     mount: SensorMountFrame
     stop_requested: Callable[[], bool] = lambda: False
@@ -305,6 +305,11 @@ class _TrialRun:
             beta = admittance.beta(math.hypot(tx, ty), radius)  # docs/admittance.md
             step = haptic_step(self.state.q_rad, self.torque_v, t_valve, beta=beta,
                                spin_rate=ctrl.spin_rate_rad_s, tool_offset_m=tool)  # fmt: skip
+            limited = admittance.limit(beta, correction_rate(step.n, step.tau_in_valve_nm, 1.0))
+            if limited < beta:  # the exact rate bound binds (rare): the step is linear in β only in part
+                beta = limited
+                step = haptic_step(self.state.q_rad, self.torque_v, t_valve, beta=beta,
+                                   spin_rate=ctrl.spin_rate_rad_s, tool_offset_m=tool)  # fmt: skip
             n1, n2 = step.n
             if t_c == 0.0:
                 self.safety.set_reference_axis(step.n)

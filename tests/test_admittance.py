@@ -37,6 +37,19 @@ def test_policies_never_return_a_non_positive_or_non_finite_beta(samples) -> Non
             assert beta <= max(0.52, getattr(policy, "beta_max", 0.52)) + 1e-12
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.floats(0.01, 10.0), st.lists(st.floats(0.0, 1.0, allow_nan=False), min_size=1, max_size=40))
+def test_limit_keeps_beta_positive_and_the_rate_under_the_constant_laws_peak(beta: float, per_beta) -> None:
+    policy = RateLimitedAdmittance(0.5, beta_max=10.0, max_rate_rad_s=MAX_RATE)
+    peak_constant = 0.0
+    for per in per_beta:
+        peak_constant = max(peak_constant, 0.5 * per)
+        limited = policy.limit(beta, per)
+        assert math.isfinite(limited) and limited > 0.0
+        assert limited * per <= max(peak_constant, 0.5 * per) * (1 + 1e-12) or limited == pytest.approx(0.5)
+        assert limited * per <= MAX_RATE * (1 + 1e-12)
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -1e-3])
 def test_a_bad_torque_radius_is_refused_by_name(bad: float) -> None:
     policy = RateLimitedAdmittance(0.52, beta_max=2.0, max_rate_rad_s=MAX_RATE)
@@ -83,6 +96,7 @@ def _closed_loop(policy, n0, *, spin=0.8, dt=0.01, seconds=30.0, noise_nm=0.0, s
         tau[2] = 0.0
         fx, fy = lowpass([tau[0], tau[1]])
         beta = policy.beta(math.hypot(tau[0], tau[1]), math.hypot(fx, fy))
+        beta = policy.limit(beta, correction_rate(n, tau, 1.0))
         n_dot = misalignment_rate(n, tau, beta)
         out.append((math.hypot(*n), lyapunov_rate(n, n_dot), correction_rate(n, tau, beta), beta))
         n = n + dt * n_dot
@@ -107,7 +121,7 @@ def test_rate_limited_converges_faster_without_a_higher_peak_rate() -> None:
         return (above[-1] + 1) * 0.01
 
     assert reach(fast) < 0.5 * reach(const)
-    assert fast[:, 2].max() <= const[:, 2].max() * (1 + 1e-6)
+    assert fast[:, 2].max() <= const[:, 2].max() * (1 + 1e-12)  # the exact bound: never above the paper's peak
 
 
 def test_the_adaptive_protocol_runs_through_the_trial_loop(tmp_path) -> None:
@@ -138,7 +152,7 @@ def test_the_adaptive_protocol_runs_through_the_trial_loop(tmp_path) -> None:
     limit = math.radians(5.0)
     assert all(s["correction_rate_rad_s"] <= limit * (1 + 1e-9) for s in adaptive)
     peak = max(s["correction_rate_rad_s"] for s in adaptive)
-    assert peak <= max(s["correction_rate_rad_s"] for s in constant) * 1.001
+    assert peak <= max(s["correction_rate_rad_s"] for s in constant) * (1 + 1e-9)
 
     def reach(trace, level=0.0025):
         t0 = trace[0]["t_s"]
