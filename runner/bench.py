@@ -682,7 +682,10 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
             say(f"{rate} Hz loop on the wall clock with the 7 kHz box")
             out.update(bench_loop(rate, 4.0 if quick else 20.0, work))
         say("1 kHz loop, its thread under SCHED_FIFO (when permitted)")
-        out.update(bench_loop(1000, 4.0 if quick else 20.0, work, realtime=True))
+        try:  # a real-time loop thread can starve the reader's thread: a stale-sensor trip, reported
+            out.update(bench_loop(1000, 4.0 if quick else 20.0, work, realtime=True))
+        except RuntimeError as exc:
+            out["skipped"]["loop_1khz_rt"] = str(exc)
         if not quick:
             say("1 kHz loop with the log written in the loop's thread (for comparison)")
             inline = bench_loop(1000, 20.0, work, writer="inline")

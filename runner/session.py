@@ -19,7 +19,6 @@ worker processes that ignore SIGINT/SIGTERM and poll a shared stop event.
 
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import functools
 import json
@@ -56,7 +55,6 @@ from runner.journal import (
     utc_now,
 )
 from runner.log import open_trial_log
-from runner.loop import realtime_priority
 from runner.operator import GRASP, SAFETY_PAUSE, VALVE_POSITION, Answer, AutoOperator, Operator
 from runner.trial import TrialResult, TrialSetup, run_trial, sensor_mount, valve_transform
 
@@ -401,8 +399,9 @@ def execute_trial(
     """One trial into its log; run_trial stops the arm on every way out and re-raises what it cannot handle."""
     p, t = job.protocol, job.trial
     path = Path(job.out_dir) / f"{t.trial_id}.mcap"
-    # On the wall clock the log is written by a process of its own (a chunk close stalls the caller by
-    # milliseconds) and the loop thread asks for real-time priority; the simulated clock needs neither.
+    # On the wall clock the log is written by a process of its own: a chunk close stalls the caller by
+    # milliseconds. (Real-time priority for the loop thread is not asked for: in the benchmark it starved
+    # the Net F/T receiver thread into a stale-sensor trip — docs/performance.md.)
     wall = not devices.clock.simulated
     with open_trial_log(path, writer="process" if wall else "inline", trial_meta=job.meta,
                         protocol_json=p.to_json(), protocol_sha256=p.sha256()) as log:  # fmt: skip
@@ -412,8 +411,7 @@ def execute_trial(
             stop_requested=stop_requested, stop_reason=stop_reason, confirm=confirm,
             on_tick=devices.on_tick, preamble=job.preamble,
         )  # fmt: skip
-        with realtime_priority() if wall else contextlib.nullcontext():
-            return run_trial(setup)
+        return run_trial(setup)
 
 
 def run_sim_trial(
