@@ -398,7 +398,31 @@ def _outcome_meta(outcome: dict[str, object]) -> dict[str, str]:
 # The in-process writer ----------------------------------------------------------------------------
 
 
-class TrialLog:
+class _TrialLogBase:
+    """What the in-process and the writer-process logs share: the closed-log and unknown-topic errors."""
+
+    path: Path
+    _result: Path | None
+    _channels: dict
+
+    def _no_channel(self, topic: str) -> Exception:
+        if self._result is not None:
+            return RuntimeError(f"{self.path}: the log is closed; cannot write to {topic}")
+        return ValueError(f"unknown topic {topic!r}; the record format has {', '.join(self._channels)}")
+
+    def _check_open(self) -> None:
+        if self._result is not None:
+            raise RuntimeError(f"{self.path}: the log is closed")
+
+    def write(self, topic: str, log_time_ns: int, msg: dict[str, Any]) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def event(self, log_time_ns: int, t_s: float, kind: str, phase: str, text: str) -> None:
+        """A message on /events (kinds: record.EVENT_*)."""
+        self.write(record.EVENTS, log_time_ns, {"t_s": t_s, "kind": kind, "phase": phase, "text": text})
+
+
+class TrialLog(_TrialLogBase):
     """Context manager writing one trial's MCAP log; leaving it on an exception calls `abort`."""
 
     def __init__(
@@ -443,23 +467,10 @@ class TrialLog:
         channel[1] = (sequence + 1) & _U32_MASK
         self._mcap.add_message(channel[0], log_time_ns, data, log_time_ns, sequence)
 
-    def event(self, log_time_ns: int, t_s: float, kind: str, phase: str, text: str) -> None:
-        """A message on /events (kinds: record.EVENT_*)."""
-        self.write(record.EVENTS, log_time_ns, {"t_s": t_s, "kind": kind, "phase": phase, "text": text})
-
     def flush(self) -> None:
         """Close the open chunk and hand it to the OS: a crash after this loses nothing written before it."""
         self._check_open()
         self._mcap.flush()
-
-    def _no_channel(self, topic: str) -> Exception:
-        if self._result is not None:
-            return RuntimeError(f"{self.path}: the log is closed; cannot write to {topic}")
-        return ValueError(f"unknown topic {topic!r}; the record format has {', '.join(self._channels)}")
-
-    def _check_open(self) -> None:
-        if self._result is not None:
-            raise RuntimeError(f"{self.path}: the log is closed")
 
     # Closing ---------------------------------------------------------------------------------------
 
@@ -548,7 +559,7 @@ def _raise_reply(reply: dict[str, Any], path: Path) -> None:
     raise WriterProcessError(f"{path}: the writer process failed: {kind}: {text}")
 
 
-class ProcessTrialLog:
+class ProcessTrialLog(_TrialLogBase):
     """`TrialLog`'s API, with the MCAP writing done by a writer process fed encoded bytes.
 
     The caller's per-message cost is orjson and one struct.pack; every `_SEND_BYTES` of records (and
@@ -625,10 +636,6 @@ class ProcessTrialLog:
         if len(pending) >= _SEND_BYTES:
             self._send_pending()
 
-    def event(self, log_time_ns: int, t_s: float, kind: str, phase: str, text: str) -> None:
-        """A message on /events (kinds: record.EVENT_*)."""
-        self.write(record.EVENTS, log_time_ns, {"t_s": t_s, "kind": kind, "phase": phase, "text": text})
-
     def flush(self) -> None:
         """Hand everything written so far to the writer and ask it to close its chunk (it does not wait)."""
         self._check_open()
@@ -660,15 +667,6 @@ class ProcessTrialLog:
             state = f"exited with code {code}" if code is not None else f"did not answer in {timeout_s:g} s"
             raise WriterProcessError(f"{self.path}: the writer process {state} (asked to {what})")
         return json.loads(line)
-
-    def _no_channel(self, topic: str) -> Exception:
-        if self._result is not None:
-            return RuntimeError(f"{self.path}: the log is closed; cannot write to {topic}")
-        return ValueError(f"unknown topic {topic!r}; the record format has {', '.join(self._channels)}")
-
-    def _check_open(self) -> None:
-        if self._result is not None:
-            raise RuntimeError(f"{self.path}: the log is closed")
 
     # Closing ---------------------------------------------------------------------------------------
 
