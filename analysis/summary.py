@@ -45,9 +45,16 @@ def trials_table(results: Sequence[TrialResult]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+_INCOMPLETE = ("aborted", "failed")  # log outcomes of trials that did not run to their end
+
+
 def included(results: Sequence[TrialResult], *, include_truncated: bool = False) -> list[TrialResult]:
-    """The trials that count in the cases and the summary: all but the truncated, unless asked."""
-    return [r for r in results if include_truncated or not r.row["truncated"]]
+    """The trials that count in the cases and the summary: all but the truncated, aborted and failed
+    ones (a resumed session holds its earlier attempts too), unless asked."""
+    return [
+        r for r in results
+        if include_truncated or not (r.row["truncated"] or r.row.get("status") in _INCOMPLETE)
+    ]  # fmt: skip
 
 
 def _case_key(row: dict) -> tuple:

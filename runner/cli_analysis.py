@@ -65,7 +65,7 @@ def analyze(
     include_truncated: bool = typer.Option(
         False,
         "--include-truncated",
-        help="Count truncated trials in the cases and the summary (they are always in trials.csv).",
+        help="Count truncated, aborted and failed trials in the cases and the summary (always in trials.csv).",
     ),
 ) -> None:
     """Analyse trial logs: per-trial and per-case statistics, the paper's summary, figures."""

@@ -676,3 +676,14 @@ def test_the_shipped_sample_session_analyses_out_of_the_box(tmp_path):
         assert row["driver"] == "sim" and row["status"] == "finished" and not row["truncated"]
         assert abs(row["start_tilt_y_deg"]) == pytest.approx(15.0, abs=0.3)
         assert abs(row["end_tilt_y_deg"]) < 0.25 * abs(row["start_tilt_y_deg"])  # the law worked
+
+
+def test_aborted_and_failed_attempts_stay_out_of_the_cases(tmp_path):
+    """A resumed session holds the aborted first attempt beside the finished re-run: one counts."""
+    from analysis import included
+
+    done = analyze_trial(load_log(write_trial(tmp_path / "a.mcap", duration_s=8.0, extra_topics=False).path))
+    aborted = analyze_trial(load_log(write_trial(tmp_path / "b.mcap", duration_s=8.0, extra_topics=False).path))
+    aborted.row["status"] = "aborted"
+    assert included([done, aborted]) == [done]
+    assert included([done, aborted], include_truncated=True) == [done, aborted]
