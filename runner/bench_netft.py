@@ -100,9 +100,9 @@ class _BoxProcess:
         self._proc = ctx.Process(target=_serve_box, args=(child, box_kw), name="netft-sim-box", daemon=True)
         self._proc.start()
         child.close()
-        self.port, self.http_port = self._ready()
-        self.stats: dict[str, Any] = {}
+        self.stats: dict[str, Any] = {}  # set before _ready(): a failed start calls close(), which fills them
         self.error: str | None = None
+        self.port, self.http_port = self._ready()
 
     def _ready(self) -> tuple[int, int]:
         try:
