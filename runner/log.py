@@ -40,7 +40,7 @@ import time
 import zlib
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, Any, Self
 
 import orjson
 from mcap.data_stream import RecordBuilder
@@ -421,6 +421,26 @@ class _TrialLogBase:
         """A message on /events (kinds: record.EVENT_*)."""
         self.write(record.EVENTS, log_time_ns, {"t_s": t_s, "kind": kind, "phase": phase, "text": text})
 
+    def abort(self, reason: str) -> Path:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        # Leaving without finish() keeps the data as a failed trial, whatever the reason.
+        if self._result is not None:
+            return
+        if exc_type is None:
+            self.abort("the log was closed without finish()")
+        else:
+            self.abort(f"{exc_type.__name__}: {exc}")
+
 
 class TrialLog(_TrialLogBase):
     """Context manager writing one trial's MCAP log; leaving it on an exception calls `abort`."""
@@ -510,21 +530,6 @@ class TrialLog(_TrialLogBase):
         self._result = self.path
         return self.path
 
-    def __enter__(self) -> TrialLog:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        if self._result is not None:
-            return
-        if exc_type is None:
-            self.abort("the log was closed without finish()")
-        else:
-            self.abort(f"{exc_type.__name__}: {exc}")
 
 
 # The writer process -------------------------------------------------------------------------------
@@ -714,21 +719,6 @@ class ProcessTrialLog(_TrialLogBase):
         with contextlib.suppress(Exception):
             self._in.close()
 
-    def __enter__(self) -> ProcessTrialLog:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        if self._result is not None:
-            return
-        if exc_type is None:
-            self.abort("the log was closed without finish()")
-        else:
-            self.abort(f"{exc_type.__name__}: {exc}")
 
 
 def open_trial_log(path: Path, *, writer: str = "inline", **kwargs: Any) -> TrialLog | ProcessTrialLog:
