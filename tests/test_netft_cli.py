@@ -20,25 +20,7 @@ from drivers.netft import CMD_SET_SOFTWARE_BIAS, CMD_STOP, NetFTReader
 from drivers.sim.netft_server import SimFaults, SimNetFTServer
 from runner import cli_netft
 from runner.bench_netft import bench_netft
-
-LOOPBACK = "127.0.0.1"
-RATE = 2000.0
-FORCE = (1.5, -2.0, 10.0)
-TORQUE = (0.25, -0.5, 0.125)
-
-
-def constant(t_s: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    return FORCE, TORQUE
-
-
-def wait_for(pred: Callable[[], Any], what: str, timeout: float = 3.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.002)
-    raise AssertionError(f"timed out waiting for {what}")
+from tests.test_netft import LOOPBACK, RATE, constant, wait_for  # the same box and helpers
 
 
 @pytest.fixture
