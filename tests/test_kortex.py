@@ -12,7 +12,6 @@ import logging
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -52,20 +51,8 @@ WAIT_S = 3.0  # generous upper bound for a thread to do something; never a measu
 
 
 @pytest.fixture(autouse=True)
-def _loopback_only_and_threads_joined(monkeypatch):
+def _loopback_only_and_threads_joined(loopback_only):
     """No test reaches an address other than 127.0.0.1, and every driver and double thread is joined."""
-
-    def guard(method):
-        def guarded(self, *args):
-            address = args[-1]
-            if isinstance(address, tuple) and address[0] not in ("127.0.0.1", "localhost"):
-                raise AssertionError(f"test tried to reach {address}")
-            return method(self, *args)
-
-        return guarded
-
-    for name in ("connect", "connect_ex", "sendto"):
-        monkeypatch.setattr(socket.socket, name, guard(getattr(socket.socket, name)))
     yield
     leftover = [t.name for t in threading.enumerate() if t.name.startswith(("kortex", "fake-gen3"))]
     assert not leftover, f"threads left running: {leftover}"

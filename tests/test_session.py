@@ -396,21 +396,6 @@ def test_netft_sim_puts_the_real_reader_on_the_path(tmp_path: Path) -> None:
 
 
 @pytest.fixture
-def loopback_only(monkeypatch):
-    def guard(method):
-        def guarded(self, *args):
-            address = args[-1]
-            if isinstance(address, tuple) and address[0] not in ("127.0.0.1", "localhost"):
-                raise AssertionError(f"test tried to reach {address}")
-            return method(self, *args)
-
-        return guarded
-
-    for name in ("connect", "connect_ex", "sendto"):
-        monkeypatch.setattr(socket.socket, name, guard(getattr(socket.socket, name)))
-
-
-@pytest.fixture
 def gen3(monkeypatch, loopback_only):
     monkeypatch.syspath_prepend(str(FAKES))
     monkeypatch.setenv("VALVE_KORTEX_USER", USER)
