@@ -51,6 +51,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from drivers import rt
 from drivers.base import N_JOINTS, JointState
 
 log = logging.getLogger(__name__)
@@ -272,10 +273,15 @@ class KortexConfig:
     action_timeout_s: float = 30.0  # bounded wait on a move's ACTION_END
     session_inactivity_timeout_ms: int = 60000  # as in Kinova's examples
     connection_inactivity_timeout_ms: int = 2000
+    # SCHED_FIFO priority of the streaming thread (it also trips the host watchdog): above the control
+    # loop's, so a loop that spins cannot keep it from stopping the arm (drivers/rt.py). None: default scheduler.
+    rt_priority: int | None = None
 
     def __post_init__(self) -> None:
         self._check_caps()
         self._check_limits()
+        if self.rt_priority is not None and not 1 <= self.rt_priority <= 99:
+            raise ValueError(f"KortexConfig.rt_priority = {self.rt_priority!r}: 1–99 (SCHED_FIFO) or None")
         positive = (
             "position_margin_rad",
             "watchdog_s",
@@ -462,11 +468,18 @@ class _Periodic:
     """Runs `step()` every `period_s` on a daemon thread until stopped or `step()` returns False."""
 
     def __init__(
-        self, name: str, period_s: float, step: Callable[[], bool], on_crash: Callable[[BaseException], None]
+        self,
+        name: str,
+        period_s: float,
+        step: Callable[[], bool],
+        on_crash: Callable[[BaseException], None],
+        rt_priority: int | None = None,
     ) -> None:
         self._period_s = period_s
         self._step = step
         self._on_crash = on_crash
+        self._rt_priority = rt_priority
+        self.rt_granted: bool | None = None  # None: not asked for (or not started yet)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.overruns = 0
@@ -485,6 +498,11 @@ class _Periodic:
         return not self._thread.is_alive()
 
     def _run(self) -> None:
+        if self._rt_priority is not None:
+            self.rt_granted = rt.make_current_thread_fifo(self._rt_priority)
+            if not self.rt_granted:
+                log.warning("%s: SCHED_FIFO %d not permitted; it runs under the default scheduler",
+                            self._thread.name, self._rt_priority)  # fmt: skip
         next_t = time.monotonic()
         try:
             while not self._stop.is_set():
@@ -868,6 +886,8 @@ class KortexArm:
             "cyclic_rate_hz": cfg.cyclic_rate_hz,
             "session_inactivity_timeout_ms": cfg.session_inactivity_timeout_ms,
             "connection_inactivity_timeout_ms": cfg.connection_inactivity_timeout_ms,
+            "rt_priority": cfg.rt_priority,
+            "stream_rt_granted": None if self._stream is None else self._stream.rt_granted,
         }
 
     # ---- the Arm protocol ------------------------------------------------------------------------------
@@ -1215,7 +1235,7 @@ class KortexArm:
             self._hl_sent_seq, self._hl_moving = -1, False
             self._hl_last_fb_s = time.monotonic()
             period, step, name = 1.0 / self.config.command_rate_hz, self._hl_tick, "kortex-high-level"
-        self._stream = _Periodic(name, period, step, self._on_stream_crash)
+        self._stream = _Periodic(name, period, step, self._on_stream_crash, self.config.rt_priority)
         self._stream.start()
 
     def _stop_stream_thread(self) -> None:

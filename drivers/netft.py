@@ -34,6 +34,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
+from drivers import rt
 from drivers.base import STATUS_OK, SensorHealth, WrenchSample
 
 log = logging.getLogger(__name__)
@@ -345,7 +346,9 @@ class NetFTReader:
     """WrenchSensor over ATI Net F/T RDT. Use as a context manager, or call start() and close().
 
     latest() is for the control loop (newest sample, cheap), drain() for the logger (every sample
-    since the last drain, oldest first), health() for the safety checks.
+    since the last drain, oldest first), health() for the safety checks. rt_priority: run the receiver
+    thread under SCHED_FIFO at this priority (drivers/rt.py's PRIORITY_SENSOR beside a real-time loop);
+    `rt_granted` says whether the host permitted it.
     """
 
     def __init__(
@@ -369,6 +372,7 @@ class NetFTReader:
         restart_after_s: float = 0.5,
         ft_stall_limit: int = 10,
         io_timeout_s: float = 2.0,
+        rt_priority: int | None = None,
     ) -> None:
         if mode not in ("realtime", "buffered"):
             raise ValueError(f"mode must be 'realtime' or 'buffered', got {mode!r}")
@@ -394,6 +398,12 @@ class NetFTReader:
         self._restart_after_s = restart_after_s
         self._ft_stall_limit = ft_stall_limit
         self._io_timeout_s = io_timeout_s
+        if rt_priority is not None and not 1 <= rt_priority <= 99:
+            raise ValueError(f"rt_priority must be 1–99 (SCHED_FIFO) or None, got {rt_priority}")
+        self._rt_priority = rt_priority
+        # Whether the receiver thread runs under SCHED_FIFO (None: not asked for, or not started yet).
+        self.rt_granted: bool | None = None
+        self.receiver_native_id: int | None = None
 
         self.calibration: Calibration | None = None
         self.device_info = DeviceInfo()
@@ -627,6 +637,12 @@ class NetFTReader:
 
     # Receiver thread ---------------------------------------------------------------------------
     def _receive_loop(self) -> None:
+        self.receiver_native_id = threading.get_native_id()
+        if self._rt_priority is not None:  # above the control loop's (drivers/rt.py): never starved by it
+            self.rt_granted = rt.make_current_thread_fifo(self._rt_priority)
+            if not self.rt_granted:
+                log.warning("Net F/T receiver: SCHED_FIFO %d not permitted; it runs under the default scheduler",
+                            self._rt_priority)  # fmt: skip
         try:
             self._receive()
         except BaseException as exc:  # surfaced through health() and start()

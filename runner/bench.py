@@ -9,7 +9,9 @@ Figures and targets (`TARGETS`):
 - loop_100hz / loop_1khz: the trial itself (`runner.trial.run_trial`) on the wall clock with the
   simulated arm, every message logged, and the reader taking a simulated Net F/T box that streams
   7000 Hz over loopback from another process (as the real box is another device): |period error|
-  as a fraction of the period, overruns;
+  as a fraction of the period, overruns. As `valve run` runs it: the loop thread and the reader's
+  receiver under SCHED_FIFO when permitted (drivers/rt.py). Beside it, the 1 kHz loop with another
+  process busy on a core (_loaded), and both under the default scheduler (_default_sched);
 - netft_7khz_lost: records lost by the reader at 7 kHz (runner.bench_netft, when it is there);
 - dryrun_speed_factor: simulated seconds per wall second of `valve run protocols/paper-hardware.toml
   --sim` in a child process (the 18-trial grid, two trial processes, every log written);
@@ -59,7 +61,9 @@ REQUIRED_KEYS: tuple[str, ...] = (
     "loop_100hz_period_error_median_frac", "loop_100hz_period_error_p99_frac", "loop_100hz_overruns",
     "loop_100hz_ticks", "loop_100hz_compute_p99_s",
     "loop_1khz_period_error_median_frac", "loop_1khz_period_error_p99_frac", "loop_1khz_overruns",
-    "loop_1khz_ticks", "loop_1khz_compute_p99_s", "loop_1khz_rt_period_error_p99_frac",
+    "loop_1khz_ticks", "loop_1khz_compute_p99_s", "loop_1khz_loaded_period_error_p99_frac",
+    "loop_1khz_loaded_overruns", "loop_1khz_default_sched_period_error_p99_frac",
+    "loop_1khz_default_sched_loaded_period_error_p99_frac",
     "netft_7khz_lost",
     "dryrun_speed_factor", "dryrun_speed_factor_p99", "dryrun_wall_s", "dryrun_sim_s",
     "mcap_write_msgs_per_s", "mcap_write_msgs_per_s_p99",
@@ -513,18 +517,40 @@ def netft_box(rate_hz: float = NETFT_RATE_HZ, **kw: Any) -> Iterator[dict[str, A
 # The loop on the wall clock -----------------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def busy_core() -> Iterator[None]:
+    """Another process keeping one core busy (a spinning `python -c`), as on a shared machine: the loop
+    has to win its core back for every tick."""
+    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+    try:
+        yield
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 def bench_loop(
-    rate_hz: int, duration_s: float, work: Path, *, writer: str = "process", realtime: bool = False
+    rate_hz: int,
+    duration_s: float,
+    work: Path,
+    *,
+    writer: str = "process",
+    rt_priority: bool = True,
+    loaded: bool = False,
+    name: str | None = None,
 ) -> dict[str, float]:
-    """One trial of the paper grid (correction of `duration_s`) on the wall clock: simulated arm, the
-    reader on a 7 kHz simulated box in another process, every sample and state logged (`writer`:
-    "process" for ProcessTrialLog, "inline" for TrialLog). The arm starts at the pre-grasp pose.
-    `realtime`: the trial's thread under SCHED_FIFO (runner.loop.realtime_priority), when permitted."""
+    """One trial of the paper grid (correction of `duration_s`) on the wall clock, as `valve run` runs it on
+    the hardware: simulated arm, the reader on a 7 kHz simulated box in another process, every sample and
+    state logged (`writer`: "process" for ProcessTrialLog, "inline" for TrialLog), and with `rt_priority`
+    the loop thread and the reader's receiver under SCHED_FIFO (drivers/rt.py), when permitted. `loaded`:
+    another process keeps a core busy meanwhile. The arm starts at the pre-grasp pose.
+    Keys are loop_{name}_*; name defaults to "100hz" / "1khz"."""
     from drivers.clock import MonotonicClock
     from drivers.netft import NetFTReader
+    from drivers.rt import PRIORITY_SENSOR
     from runner.devices import build_sim
     from runner.log import open_trial_log
-    from runner.loop import realtime_priority
+    from runner.loop import wall_clock_loop
     from runner.session import trial_meta
     from runner.trial import TrialSetup, run_trial, sensor_mount
 
@@ -532,25 +558,28 @@ def bench_loop(
     protocol, trial, q_pre, _, t_valve = _grasp_case(
         rate_hz, duration_s, ("controller.stop.torque_radius_nm=0", "safety.max_overrun_streak=1000000")
     )
+    name = name or ("1khz" if rate_hz == 1000 else f"{rate_hz}hz")
     clock = MonotonicClock()
     devices = build_sim(protocol, trial, clock, q0_rad=q_pre)
-    path = work / f"loop-{rate_hz}hz-{writer}{'-rt' if realtime else ''}.mcap"
-    with netft_box() as box:
+    path = work / f"loop-{name}-{writer}.mcap"
+    load = busy_core() if loaded else contextlib.nullcontext()
+    with netft_box() as box, load:
         reader = NetFTReader(LOOPBACK, port=box["port"], http_port=box["http_port"], rdt_rate_hz=NETFT_RATE_HZ,
-                             stale_after_s=max(protocol.safety.sensor_stale_s, 1.5 / rate_hz))  # fmt: skip
+                             stale_after_s=max(protocol.safety.sensor_stale_s, 1.5 / rate_hz),
+                             rt_priority=PRIORITY_SENSOR if rt_priority else None)  # fmt: skip
         with reader:
             log = open_trial_log(path, writer=writer, trial_meta=trial_meta(protocol, trial, "sim"),
                                  protocol_json=protocol.to_json(), protocol_sha256=protocol.sha256())  # fmt: skip
             setup = TrialSetup(protocol, trial, devices.arm, reader, clock, log, t_valve, sensor_mount(protocol))
-            with realtime_priority() if realtime else contextlib.nullcontext(False) as granted:
+            with wall_clock_loop(rt_priority) as granted:
                 result = run_trial(setup)
             stats = reader.stats
+            reader_rt = bool(reader.rt_granted)
     if result.status != "finished":
-        raise RuntimeError(f"the {rate_hz} Hz loop trial ended {result.status}: {result.reason}")
-    name = ("1khz" if rate_hz == 1000 else f"{rate_hz}hz") + ("_rt" if realtime else "")
+        raise RuntimeError(f"the {name} loop trial ended {result.status}: {result.reason}")
     timing = result.timing
     return {
-        f"loop_{name}_realtime_granted": bool(granted),
+        f"loop_{name}_realtime_granted": bool(granted) and reader_rt,
         f"loop_{name}_period_error_median_frac": timing["period_error_median_frac"],
         f"loop_{name}_period_error_p99_frac": timing["period_error_p99_frac"],
         f"loop_{name}_period_error_max_frac": timing["period_error_max_frac"],
@@ -678,18 +707,18 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
         out["skipped"].update(skipped)
         say("analysis of the dry run's logs")
         out.update(bench_analysis(logs, 3 if quick else 5))
+        loop_s = 4.0 if quick else 20.0
         for rate in (100, 1000):
-            say(f"{rate} Hz loop on the wall clock with the 7 kHz box")
-            out.update(bench_loop(rate, 4.0 if quick else 20.0, work))
-        say("1 kHz loop, its thread under SCHED_FIFO (when permitted)")
-        try:  # a real-time loop thread can starve the reader's thread: a stale-sensor trip, reported
-            out.update(bench_loop(1000, 4.0 if quick else 20.0, work, realtime=True))
-        except RuntimeError as exc:
-            out["skipped"]["loop_1khz_rt"] = str(exc)
+            say(f"{rate} Hz loop on the wall clock with the 7 kHz box, as valve run runs it")
+            out.update(bench_loop(rate, loop_s, work))
+        say("1 kHz loop with another process keeping a core busy")
+        out.update(bench_loop(1000, loop_s, work, loaded=True, name="1khz_loaded"))
+        say("1 kHz loop under the default scheduler (--no-rt-priority), idle and loaded")
+        out.update(bench_loop(1000, loop_s, work, rt_priority=False, name="1khz_default_sched"))
+        out.update(bench_loop(1000, loop_s, work, rt_priority=False, loaded=True, name="1khz_default_sched_loaded"))
         if not quick:
             say("1 kHz loop with the log written in the loop's thread (for comparison)")
-            inline = bench_loop(1000, 20.0, work, writer="inline")
-            out.update({k.replace("loop_1khz_", "loop_1khz_inline_writer_"): v for k, v in inline.items()})
+            out.update(bench_loop(1000, loop_s, work, writer="inline", name="1khz_inline_writer"))
         say("Net F/T at 7 kHz (runner.bench_netft)")
         figures, skipped = bench_netft_lost(quick, 3.0 if quick else 30.0)
         out.update(figures)

@@ -105,6 +105,7 @@ def rig_spec(
     netft_http_port: int,
     physics: str = "spring",
     physics_params: Path | None = None,
+    rt_priority: bool = True,
 ) -> RigSpec:
     if sim == bool(robot):
         fail("choose the devices: --sim for the dry run, or --robot HOST for the hardware" if not sim
@@ -120,6 +121,7 @@ def rig_spec(
         netft_host=netft_host or "",
         netft_port=netft_port,
         netft_http_port=netft_http_port,
+        rt_priority=rt_priority,
     )
     checked_preflight(spec)
     return spec
@@ -348,6 +350,11 @@ def run(
         help=escape("The valve's contact model: spring (the paper's) or drake (pip install -e '.[drake]')."),
     ),
     physics_params: Path | None = typer.Option(None, "--physics-params", help="A Drake parameter file (TOML)."),
+    rt_priority: bool = typer.Option(
+        True,
+        "--rt-priority/--no-rt-priority",
+        help="On the wall clock: the loop, sensor and arm threads under SCHED_FIFO when the host permits it.",
+    ),
     limit: int = _LIMIT,
     overrides: list[str] = _SET,
     jobs: int = typer.Option(
@@ -360,7 +367,8 @@ def run(
     """Run every trial of PROTOCOL into a session directory: one MCAP log per trial and a journal."""
     with console_logging():
         protocol = load_checked(protocol_path, overrides)
-        spec = rig_spec(sim, robot, sensor, realtime, netft_host, netft_port, netft_http_port, physics, physics_params)
+        spec = rig_spec(sim, robot, sensor, realtime, netft_host, netft_port, netft_http_port, physics, physics_params,
+                        rt_priority)  # fmt: skip
         checked_physics(spec, protocol)
         trials = protocol.trials()[:limit] if limit else protocol.trials()
         out = out or Path("runs") / f"{protocol.name}-{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}"

@@ -25,6 +25,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from drivers import rt
 from drivers.base import Arm, WrenchSensor
 from drivers.clock import Clock, MonotonicClock, SimClock
 from drivers.sim.arm import SimArm
@@ -69,6 +70,7 @@ class TrialDevices:
     clock: Clock
     on_tick: Callable[[], None] | None = None  # called once per tick before the sensor is read
     world: ValveWorld | None = None  # the simulated valve, when there is one
+    rt_priority: bool = False  # the trial's loop thread under SCHED_FIFO (drivers/rt.py), when permitted
 
 
 def build_sim(
@@ -138,6 +140,9 @@ class RigSpec:
     netft_host: str = ""
     netft_port: int = NETFT_RDT_PORT
     netft_http_port: int = NETFT_HTTP_PORT
+    # On the wall clock, the loop, the sensor's receiver and the arm's streaming thread under SCHED_FIFO
+    # (drivers/rt.py's ladder) when the host permits it; the simulated clock ignores it.
+    rt_priority: bool = True
 
     @property
     def wall_clock(self) -> bool:
@@ -201,8 +206,8 @@ def open_rig(spec: RigSpec, protocol: ExperimentProtocol, *, start_q_rad: np.nda
         return HardwareRig(spec, protocol)
     physics = {"physics": spec.physics, "physics_params": spec.physics_params or None}
     if spec.sensor == "netft-sim":
-        return NetFTSimRig(protocol, start_q_rad=start_q_rad, **physics)
-    return SimRig(protocol, realtime=spec.realtime, start_q_rad=start_q_rad, **physics)
+        return NetFTSimRig(protocol, start_q_rad=start_q_rad, rt_priority=spec.rt_priority, **physics)
+    return SimRig(protocol, realtime=spec.realtime, start_q_rad=start_q_rad, rt_priority=spec.rt_priority, **physics)
 
 
 class Rig(Protocol):
@@ -246,17 +251,19 @@ class SimRig(_NoContext):
         start_q_rad: np.ndarray | None = None,
         physics: str = "spring",
         physics_params: str | Path | None = None,
+        rt_priority: bool = False,
     ) -> None:
         self.protocol = protocol
         self.realtime = realtime
         self.start_q_rad = start_q_rad
         self.physics, self.physics_params = physics, physics_params
+        self.rt_priority = rt_priority and realtime  # the simulated clock has no deadlines to keep
 
     def trial_devices(self, trial: Trial) -> TrialDevices:
         clock: Clock = MonotonicClock() if self.realtime else SimClock()
         d = build_sim(self.protocol, trial, clock, q0_rad=self.start_q_rad, physics=self.physics,
                       physics_params=self.physics_params)  # fmt: skip
-        return TrialDevices(d.arm, d.sensor, clock, world=d.world)
+        return TrialDevices(d.arm, d.sensor, clock, world=d.world, rt_priority=self.rt_priority)
 
     def describe(self) -> dict[str, str]:
         sim = {"driver": "sim", "clock": "wall" if self.realtime else "simulated", "physics": self.physics}
@@ -296,10 +303,12 @@ class NetFTSimRig:
         start_q_rad: np.ndarray | None = None,
         physics: str = "spring",
         physics_params: str | Path | None = None,
+        rt_priority: bool = False,
     ) -> None:
         self.protocol = protocol
         self.start_q_rad = start_q_rad
         self.physics, self.physics_params = physics, physics_params
+        self.rt_priority = rt_priority
         sim = protocol.sim
         self.snapshot = WrenchSnapshot(sim.force_bias_n, sim.torque_bias_nm)
         self.clock = MonotonicClock()
@@ -322,6 +331,7 @@ class NetFTSimRig:
             self.reader = self._stack.enter_context(NetFTReader(
                 "127.0.0.1", port=self.server.port, http_port=self.server.http_port, calibration="http",
                 stale_after_s=max(safety.sensor_stale_s, 1.5 / self.protocol.controller.rate_hz),
+                rt_priority=rt.PRIORITY_SENSOR if self.rt_priority else None,
             ))  # fmt: skip
         except BaseException:
             self._stack.close()
@@ -337,7 +347,8 @@ class NetFTSimRig:
         self.snapshot.reset()
         self.reader.drain()  # samples from between trials belong to no trial
         world = d.world
-        return TrialDevices(d.arm, self.reader, self.clock, on_tick=lambda: self.snapshot.update(world), world=world)
+        return TrialDevices(d.arm, self.reader, self.clock, on_tick=lambda: self.snapshot.update(world), world=world,
+                            rt_priority=self.rt_priority)  # fmt: skip
 
     def describe(self) -> dict[str, str]:
         return {
@@ -369,7 +380,8 @@ class HardwareRig:
         p = self.protocol
         cap = min(p.arm.max_joint_speed_rad_s, p.safety.max_joint_speed_rad_s)
         watchdog_s = min(1.0, max(WATCHDOG_MIN_S, WATCHDOG_PERIODS / p.controller.rate_hz))
-        return KortexConfig(speed_caps_rad_s=(cap,) * 7, watchdog_s=watchdog_s)
+        return KortexConfig(speed_caps_rad_s=(cap,) * 7, watchdog_s=watchdog_s,
+                            rt_priority=rt.PRIORITY_ARM_STREAM if self.spec.rt_priority else None)  # fmt: skip
 
     def __enter__(self) -> HardwareRig:
         from drivers.kortex import KortexArm
@@ -380,6 +392,7 @@ class HardwareRig:
             # The sensor first: a box that does not answer stops the session before the arm is started.
             self.reader = self._stack.enter_context(NetFTReader(
                 s.netft_host, port=s.netft_port, http_port=s.netft_http_port, stale_after_s=p.safety.sensor_stale_s,
+                rt_priority=rt.PRIORITY_SENSOR if s.rt_priority else None,
             ))  # fmt: skip
             self.arm = self._stack.enter_context(
                 KortexArm(s.robot_host, mode=p.arm.command_mode, config=self.kortex_config())
@@ -394,7 +407,7 @@ class HardwareRig:
 
     def trial_devices(self, trial: Trial) -> TrialDevices:
         self.reader.drain()
-        return TrialDevices(self.arm, self.reader, self.clock)
+        return TrialDevices(self.arm, self.reader, self.clock, rt_priority=self.spec.rt_priority)
 
     def describe(self) -> dict[str, str]:
         return {
@@ -420,4 +433,5 @@ def _reader_facts(reader: Any) -> dict[str, Any]:
         "rdt_rate_hz": reader.rdt_rate_hz,
         "stale_after_s": reader.stale_after_s,
         "prodname": reader.device_info.prodname,
+        "rt_granted": reader.rt_granted,  # the receiver thread under SCHED_FIFO (None: not asked for)
     }

@@ -8,13 +8,14 @@ must never send a flurry of stale commands.
 from __future__ import annotations
 
 import contextlib
-import os
+import gc
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from drivers import rt
 from drivers.clock import Clock
 
 
@@ -123,26 +124,30 @@ class FixedRateLoop:
         return self._streak
 
 
-@contextlib.contextmanager
-def realtime_priority(priority: int = 50) -> Iterator[bool]:
-    """Run the calling thread under SCHED_FIFO at `priority` while inside; yields whether it was granted.
+def realtime_priority(priority: int = rt.PRIORITY_LOOP) -> contextlib.AbstractContextManager[bool]:
+    """The calling thread (a wall-clock loop's) under SCHED_FIFO while inside; yields whether it was granted.
 
-    For a loop on the wall clock on a machine that also runs other work: under the default scheduler a
-    1 kHz loop waits behind any runnable process for hundreds of µs (docs/performance.md). Threads and
-    processes started inside inherit the policy; those started before (a sensor's receiver thread, a log's
-    writer process) keep theirs. Without the privilege (CAP_SYS_NICE) nothing changes. Linux only.
+    The loop's place in the priority ladder of drivers/rt.py: the sensor's receiver thread and the arm's
+    streaming thread run above it, so the loop never starves what it depends on. Without the privilege
+    (CAP_SYS_NICE) nothing changes. Linux only.
     """
-    get, set_ = getattr(os, "sched_getscheduler", None), getattr(os, "sched_setscheduler", None)
-    if get is None or set_ is None:
-        yield False
-        return
-    old_policy, old_param = get(0), os.sched_getparam(0)
+    return rt.fifo_while(priority)
+
+
+@contextlib.contextmanager
+def wall_clock_loop(rt_priority: bool) -> Iterator[bool | None]:
+    """What a loop on the wall clock runs inside (the trial's, in `valve run` and in `valve bench`).
+
+    - The heap that exists before the loop (modules, numpy, the protocol) is frozen out of the cyclic
+      collector (gc.freeze): a full collection over it stalled a 1 kHz tick by 13 ms; with it frozen, a
+      collection visits only what the loop itself made.
+    - With `rt_priority`, the calling thread under SCHED_FIFO (`realtime_priority`).
+    Yields whether SCHED_FIFO was granted, None when it was not asked for.
+    """
+    gc.collect()
+    gc.freeze()
     try:
-        set_(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError):
-        yield False
-        return
-    try:
-        yield True
+        with realtime_priority() if rt_priority else contextlib.nullcontext(None) as granted:
+            yield granted
     finally:
-        set_(0, old_policy, old_param)
+        gc.unfreeze()

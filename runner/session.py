@@ -19,6 +19,7 @@ worker processes that ignore SIGINT/SIGTERM and poll a shared stop event.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import functools
 import json
@@ -35,6 +36,7 @@ from typing import Any
 
 from mcap.reader import make_reader
 
+from drivers import rt
 from drivers.clock import MonotonicClock, SimClock
 from protocols import record
 from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
@@ -55,6 +57,7 @@ from runner.journal import (
     utc_now,
 )
 from runner.log import open_trial_log
+from runner.loop import wall_clock_loop
 from runner.operator import GRASP, SAFETY_PAUSE, VALVE_POSITION, Answer, AutoOperator, Operator
 from runner.trial import TrialResult, TrialSetup, run_trial, sensor_mount, valve_transform
 
@@ -399,17 +402,21 @@ def execute_trial(
     """One trial into its log; run_trial stops the arm on every way out and re-raises what it cannot handle."""
     p, t = job.protocol, job.trial
     path = Path(job.out_dir) / f"{t.trial_id}.mcap"
-    # On the wall clock the log is written by a process of its own: a chunk close stalls the caller by
-    # milliseconds. (Real-time priority for the loop thread is not asked for: in the benchmark it starved
-    # the Net F/T receiver thread into a stale-sensor trip — docs/performance.md.)
+    # On the wall clock the log is written by a process of its own (a chunk close stalls the caller by
+    # milliseconds), started before the loop thread turns real-time so that it never is.
     wall = not devices.clock.simulated
+    rt_loop = wall_clock_loop(devices.rt_priority) if wall else contextlib.nullcontext(None)
     with open_trial_log(path, writer="process" if wall else "inline", trial_meta=job.meta,
-                        protocol_json=p.to_json(), protocol_sha256=p.sha256()) as log:  # fmt: skip
+                        protocol_json=p.to_json(), protocol_sha256=p.sha256()) as log, rt_loop as granted:  # fmt: skip
+        preamble = job.preamble
+        if granted is not None:  # the loop's scheduling, in the log beside its timing
+            preamble += ((record.EVENT_MESSAGE, f"loop thread: SCHED_FIFO {rt.PRIORITY_LOOP}" if granted
+                          else "loop thread: SCHED_FIFO not permitted; default scheduler"),)  # fmt: skip
         setup = TrialSetup(
             p, t, devices.arm, devices.sensor, devices.clock, log,
             valve_transform(t.valve.position_m, t.valve.rpy_deg), sensor_mount(p),
             stop_requested=stop_requested, stop_reason=stop_reason, confirm=confirm,
-            on_tick=devices.on_tick, preamble=job.preamble,
+            on_tick=devices.on_tick, preamble=preamble,
         )  # fmt: skip
         return run_trial(setup)
 

@@ -182,6 +182,17 @@ class _TrialRun:
         self._next_flush_s = self._t_s(self.s.clock.now_ns()) + FLUSH_EVERY_S
 
     # -- one tick's I/O -----------------------------------------------------------------------
+    def log_wrenches(self) -> None:
+        """Every wrench sample since the last drain, to /ft/wrench."""
+        log = self.s.log
+        for w in self.s.sensor.drain():
+            f, t = w.force_n, w.torque_nm
+            log.write(record.FT_WRENCH, self._log_time(w.t_mono_ns), {
+                "t_s": self._t_s(w.t_mono_ns), "fx_n": f[0], "fy_n": f[1], "fz_n": f[2],
+                "tx_nm": t[0], "ty_nm": t[1], "tz_nm": t[2],
+                "rdt_sequence": w.rdt_sequence, "ft_sequence": w.ft_sequence, "status": w.status,
+            })  # fmt: skip
+
     def sense(self, tick: Tick) -> None:
         s, log = self.s, self.s.log
         if s.on_tick is not None:
@@ -190,13 +201,7 @@ class _TrialRun:
         log.write(record.JOINT_STATE, self._log_time(tick.t_ns), {
             "t_s": self._t_s(state.t_mono_ns), "q_rad": state.q_rad, "qd_rad_s": state.qd_rad_s,
         })  # fmt: skip
-        for w in s.sensor.drain():
-            f, t = w.force_n, w.torque_nm
-            log.write(record.FT_WRENCH, self._log_time(w.t_mono_ns), {
-                "t_s": self._t_s(w.t_mono_ns), "fx_n": f[0], "fy_n": f[1], "fz_n": f[2],
-                "tx_nm": t[0], "ty_nm": t[1], "tz_nm": t[2],
-                "rdt_sequence": w.rdt_sequence, "ft_sequence": w.ft_sequence, "status": w.status,
-            })  # fmt: skip
+        self.log_wrenches()
         latest = s.sensor.latest()
         self.torque_v = None
         if latest is not None:
@@ -380,6 +385,9 @@ class _TrialRun:
         s, r = self.s, self.result
         for kind, text in s.preamble:
             self.event(kind, text)
+        # What a streaming sensor sent while the log was opened (a 7 kHz box: ~1000 samples), logged now
+        # rather than by the first tick, which would overrun.
+        self.log_wrenches()
         q_pre, q_grasp = self.planned_targets()
         self.move("approach", q_pre)
         self.move("descend", q_grasp)

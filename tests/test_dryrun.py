@@ -213,7 +213,7 @@ def test_an_exception_stops_the_arm_and_keeps_the_log(tmp_path: Path) -> None:
     trial = protocol.trials()[0]
     clock = SimClock()
     devices = build_sim(protocol, trial, clock)
-    devices.sensor = _Exploding(devices.sensor, after=30)
+    devices.sensor = _Exploding(devices.sensor, after=31)  # one drain before the loop, then one per tick
     log = _log(tmp_path, protocol, trial)
     with pytest.raises(RuntimeError, match="cable"):
         run_trial(_setup(protocol, trial, clock, log, devices))
