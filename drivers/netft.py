@@ -287,6 +287,7 @@ class _Counters:
         "malformed",
         "out_of_order",
         "received",
+        "restart_gap",
         "restarts",
         "resyncs",
         "saturations",
@@ -307,7 +308,10 @@ class NetFTStats:
     received counts every well-formed record, duplicates and out-of-order ones included; the
     consumer got `received - duplicates - out_of_order` of them. lost counts rdt_sequence numbers
     skipped over (mod 2^32); a late record is dropped, so it stays counted as lost and also as
-    out_of_order. status_errors includes saturations.
+    out_of_order. status_errors includes saturations. restart_gap counts the records a restart of the
+    stream (a lease renewal, a bias, a silence restart) left out: rdt_sequence starts again at 1 there,
+    so only ft_sequence (the box's 7000 Hz clock, never reset) shows them — e.g. a buffered box that drops
+    its half-filled datagram when the start request arrives. They are holes in the data, not network loss.
     """
 
     received: int
@@ -326,6 +330,7 @@ class NetFTStats:
     restarts: int  # automatic start requests after the stream went silent
     newest_age_s: float  # age of the newest sample (inf before the first)
     rate_hz: float  # the box's streaming rate in the current stream, on its own 7000 Hz clock
+    restart_gap: int = 0  # records left out across stream restarts (from ft_sequence)
 
     def counters(self) -> dict[str, int]:
         return {k: v for k, v in asdict(self).items() if isinstance(v, int)}
@@ -726,11 +731,26 @@ class NetFTReader:
         rdt = rec[0]
         if count_lost and rdt <= _RESTART_WINDOW:
             self._c.lost += rdt - 1
+            self._count_restart_gap(rec[1], rdt)
         self._restart_pending = False
         self._stream_first = (rdt, rec[1])
         self._stream_records = 0
         self._next_renew = self._lease_count // 2
         self._stream_started.set()
+
+    def _count_restart_gap(self, ft: int, rdt: int) -> None:
+        """Records due between the old stream's last one and this new stream's first, on the box's clock,
+        that neither stream sent: the (rdt - 1) of the new stream that never arrived are lost already."""
+        latest, prev_ft = self._latest, self._prev_ft
+        if latest is None or prev_ft is None:
+            return  # the first stream of this reader
+        rate = self._box_rate(latest[1]) or self.rdt_rate_hz  # measured on the old stream, else configured
+        d_ft = (ft - prev_ft) & SEQ_MASK
+        if d_ft >= SEQ_HALF:
+            return  # ft_sequence went backwards: the box was power-cycled, nothing to count
+        unsent = round(d_ft * rate / INTERNAL_RATE_HZ) - 1 - (rdt - 1)
+        if unsent > 0:
+            self._c.restart_gap += unsent
 
     def _renew_lease(self) -> None:
         # Renewing restarts rdt_sequence at 1; _restart_pending tells the new stream apart.
@@ -813,6 +833,7 @@ class NetFTReader:
             restarts=c.restarts,
             newest_age_s=age,
             rate_hz=rate,
+            restart_gap=c.restart_gap,
         )
 
     def _box_rate(self, rec: tuple[int, ...]) -> float:

@@ -305,6 +305,34 @@ def test_lease_is_renewed_without_loss() -> None:
         assert (CMD_START_REALTIME, 100) in {c[:2] for c in box.commands}
         stats = reader.stats
     assert stats.lost == stats.out_of_order == stats.resyncs == 0
+    assert stats.restart_gap == 0  # a real-time box renews seamlessly
+
+
+def test_records_a_restart_left_out_are_counted_from_ft_sequence() -> None:
+    # rdt_sequence starts again at 1 on every start request, so only ft_sequence (the box's 7000 Hz clock)
+    # shows records that neither stream sent: here 1000 Hz (7 ft ticks a record), and a renewal after
+    # which the box's first record is 5 records late, 2 of them the new stream's own (rdt 3 comes first).
+    reader = NetFTReader(LOOPBACK, counts_per_force=1e6, counts_per_torque=1e6, lease_s=0)
+    ft0, t = 1_000_000, 0
+    for rdt in range(1, 11):
+        reader._on_record(t, (rdt, ft0 + 7 * (rdt - 1), 0, 0, 0, 0, 0, 0, 0))
+    reader._restart_pending = True
+    reader._on_record(t, (3, ft0 + 7 * 9 + 7 * 6, 0, 0, 0, 0, 0, 0, 0))  # 5 records due in between
+    stats = reader.stats
+    assert stats.lost == 2  # rdt 1 and 2 of the new stream
+    assert stats.restart_gap == 3  # the other 3: never sent by either stream
+    assert stats.out_of_order == stats.resyncs == 0
+    reader.close()
+
+
+def test_a_buffered_box_renewing_its_lease_is_accounted_for() -> None:
+    # At 7 kHz a renewal may reach the simulated box while it holds a half-filled datagram, which it then
+    # drops (box.stats.discarded): the reader's restart_gap must match it. Between renewals the two agree.
+    with running(reader_kw={"lease_s": 0.05, "mode": "buffered"}, rate_hz=7000.0, buffer_size=7) as (box, reader):
+        wait_for(lambda: box.stats.starts >= 10, "lease renewals")
+        wait_for(lambda: reader.stats.restart_gap == box.stats.discarded, "the reader's count to match the box's")
+        stats = reader.stats
+    assert stats.lost == stats.out_of_order == 0
 
 
 # Health --------------------------------------------------------------------------------------------

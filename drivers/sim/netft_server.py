@@ -97,6 +97,7 @@ class SimStats:
     reordered: int = 0
     malformed_sent: int = 0
     late_skipped: int = 0  # records never produced because the server was far behind schedule
+    discarded: int = 0  # buffered records dropped unsent because a new start request replaced the stream
     http_requests: int = 0
     calinfo_requests: int = 0
 
@@ -318,6 +319,7 @@ class SimNetFTServer:
         if flush:
             self._flush_held()
             self._flush_pending()
+        self.stats.discarded += len(self._pending)  # a half-filled datagram the new stream replaces
         self._held = None
         self._pending.clear()
         self.streaming = False
