@@ -707,15 +707,15 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
         out["skipped"].update(skipped)
         say("analysis of the dry run's logs")
         out.update(bench_analysis(logs, 3 if quick else 5))
-        loop_s = 4.0 if quick else 20.0
+        loop_s, side_s = (3.0, 2.0) if quick else (20.0, 20.0)  # seconds of correction (plus ~3.5 s of moves)
         for rate in (100, 1000):
             say(f"{rate} Hz loop on the wall clock with the 7 kHz box, as valve run runs it")
             out.update(bench_loop(rate, loop_s, work))
         say("1 kHz loop with another process keeping a core busy")
-        out.update(bench_loop(1000, loop_s, work, loaded=True, name="1khz_loaded"))
+        out.update(bench_loop(1000, side_s, work, loaded=True, name="1khz_loaded"))
         say("1 kHz loop under the default scheduler (--no-rt-priority), idle and loaded")
-        out.update(bench_loop(1000, loop_s, work, rt_priority=False, name="1khz_default_sched"))
-        out.update(bench_loop(1000, loop_s, work, rt_priority=False, loaded=True, name="1khz_default_sched_loaded"))
+        out.update(bench_loop(1000, side_s, work, rt_priority=False, name="1khz_default_sched"))
+        out.update(bench_loop(1000, side_s, work, rt_priority=False, loaded=True, name="1khz_default_sched_loaded"))
         if not quick:
             say("1 kHz loop with the log written in the loop's thread (for comparison)")
             out.update(bench_loop(1000, loop_s, work, writer="inline", name="1khz_inline_writer"))

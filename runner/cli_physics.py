@@ -14,9 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import typer
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
 from rich.markup import escape
 from rich.table import Table
 
@@ -72,6 +69,10 @@ def _write_tables(results, out: Path) -> list[Path]:
 def plot_loci(results, path: Path, *, title: str = "") -> Path:
     """Top row: the (τx, τy) loci of both backends per tilt. Bottom: Drake − spring against θ."""
     cols = len(results)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # here: every `valve` command imports this module
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
     fig = Figure(figsize=(3.6 * cols, 6.4), dpi=100)
     FigureCanvasAgg(fig)
     fig.subplots_adjust(left=0.08, right=0.98, bottom=0.08, top=0.86, hspace=0.35, wspace=0.35)

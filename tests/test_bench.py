@@ -251,3 +251,14 @@ def test_valve_bench_quick_reports_every_figure(tmp_path: Path) -> None:
     for peer, key in (("pinocchio", "kinematics_vs_pinocchio_ratio"), ("protobuf", "json_vs_protobuf_encode_ratio"),
                       ("NetFT", "netft_reader_vs_package_cpu_ratio")):  # fmt: skip
         assert (key in data and math.isfinite(data[key])) or peer in data["skipped"], peer
+
+
+def test_the_cli_starts_without_the_plotting_and_signal_libraries() -> None:
+    """Every `valve` command (and every dry-run start) imports runner.cli: matplotlib (0.35 s) and
+    scipy.signal (0.5 s) are imported only by what plots or filters offline."""
+    import subprocess
+    import sys
+
+    code = ("import sys, runner.cli; heavy = {'matplotlib', 'scipy.signal', 'pandas'} & set(sys.modules); "
+            "assert not heavy, sorted(heavy)")  # fmt: skip
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
