@@ -34,17 +34,20 @@ class SafetyLimits:
 class SafetyMonitor:
     def __init__(self, limits: SafetyLimits) -> None:
         self.limits = limits
-        self._z0: np.ndarray | None = None
+        self._z0: tuple[float, float, float] | None = None
 
     def set_reference_axis(self, n: tuple[float, float]) -> None:
         """The gripper axis at the start of the correction; the correction is measured from it."""
         self._z0 = _axis(n)
 
-    def check_sensor(self, health: SensorHealth, torque_in_valve_nm: np.ndarray | None) -> str | None:
+    def check_sensor(
+        self, health: SensorHealth, torque_in_valve_nm: np.ndarray | tuple[float, float, float] | None
+    ) -> str | None:
         if not health.ok:
             return f"wrench sensor: {health.reason}"
         if torque_in_valve_nm is not None:
-            values = [abs(v) for v in torque_in_valve_nm.tolist()]
+            t = torque_in_valve_nm  # an array, or the 3-tuple a wrench sample carries (the trial's fast path)
+            values = [abs(v) for v in (t.tolist() if type(t) is np.ndarray else t)]
             if not all(map(math.isfinite, values)):  # max() would skip a NaN that is not first
                 return "wrench sensor: non-finite torque"
             peak = max(values)
@@ -62,7 +65,12 @@ class SafetyMonitor:
     def check_correction(self, n: tuple[float, float]) -> str | None:
         if self._z0 is None:
             return None
-        angle = math.degrees(math.acos(max(-1.0, min(1.0, float(_axis(n) @ self._z0)))))
+        a0, a1, a2 = _axis(n)
+        b0, b1, b2 = self._z0
+        cos = a0 * b0 + a1 * b1 + a2 * b2  # z_G · z_G0, in scalars
+        if not math.isfinite(cos):  # the clamp below would turn a NaN into 0°, which never trips
+            return f"correction: non-finite gripper axis n = ({n[0]}, {n[1]})"
+        angle = math.degrees(math.acos(max(-1.0, min(1.0, cos))))
         if angle > self.limits.max_correction_deg:
             limit = self.limits.max_correction_deg
             return f"correction {angle:.1f}° from the start pose exceeds max_correction_deg {limit}"
@@ -94,6 +102,7 @@ class SafetyMonitor:
         return None
 
 
-def _axis(n: tuple[float, float]) -> np.ndarray:
-    s = math.sqrt(n[0] * n[0] + n[1] * n[1] + 1.0)  # scalars: this runs every tick
-    return np.array((n[0] / s, n[1] / s, 1.0 / s))
+def _axis(n: tuple[float, float]) -> tuple[float, float, float]:
+    """z_G = (n1, n2, 1)/σ as 3 floats (scalars: this runs every tick)."""
+    s = math.sqrt(n[0] * n[0] + n[1] * n[1] + 1.0)
+    return n[0] / s, n[1] / s, 1.0 / s

@@ -213,3 +213,39 @@ def test_monitor_checks_trip_past_their_limits_only(monitor: SafetyMonitor) -> N
     monitor.set_reference_axis((0.0, 0.0))
     assert monitor.check_correction((math.tan(math.radians(9.9)), 0.0)) is None
     assert "max_correction_deg" in monitor.check_correction((math.tan(math.radians(10.1)), 0.0))
+
+
+def test_monitor_takes_a_wrench_samples_tuple_as_it_takes_the_array(monitor: SafetyMonitor) -> None:
+    """The trial hands check_sensor the sample's 3-tuple when the mount is the identity: the same verdicts."""
+    ok = SensorHealth(ok=True, age_s=0.001)
+    for torque in ((0.0, 0.99, -0.99), (0.0, 0.0, -1.01), (0.0, math.nan, 0.0), (math.nan, 0.0, 2.0), (math.inf, 0, 0)):
+        assert monitor.check_sensor(ok, torque) == monitor.check_sensor(ok, np.array(torque, dtype=float))
+    assert "non-finite" in monitor.check_sensor(ok, (math.nan, 0.0, 2.0))  # a NaN first or not, it trips
+
+
+def test_the_scalar_correction_angle_is_the_vector_one(monitor: SafetyMonitor) -> None:
+    """check_correction's angle in scalars against the same angle from numpy vectors, either side of the limit."""
+    rng = np.random.default_rng(4)
+    monitor.set_reference_axis((0.05, -0.03))
+    z0 = np.array([0.05, -0.03, 1.0]) / math.sqrt(0.05**2 + 0.03**2 + 1.0)
+    tripped = 0
+    for _ in range(300):
+        n = tuple(rng.uniform(-0.4, 0.4, 2).tolist())
+        z = np.array([n[0], n[1], 1.0]) / math.sqrt(n[0] ** 2 + n[1] ** 2 + 1.0)
+        angle = math.degrees(math.acos(float(np.clip(z @ z0, -1.0, 1.0))))
+        if abs(angle - 10.0) < 1e-9:
+            continue  # a rounding apart from the limit: either verdict is right
+        reason = monitor.check_correction(n)
+        assert (reason is not None) == (angle > 10.0), (n, angle, reason)
+        tripped += reason is not None
+        if reason is not None:
+            assert f"correction {angle:.1f}° from the start pose" in reason
+    assert 30 < tripped < 270
+
+
+@pytest.mark.parametrize("n", [(math.nan, 0.0), (0.0, math.nan), (math.inf, 0.0), (-math.inf, math.nan)])
+def test_a_non_finite_gripper_axis_trips_the_correction_check(monitor: SafetyMonitor, n) -> None:
+    """acos of a clamped NaN is 0°: without its own check a NaN axis would pass as 'no correction'."""
+    monitor.set_reference_axis((0.0, 0.0))
+    reason = monitor.check_correction(n)
+    assert reason is not None and "non-finite" in reason
