@@ -17,6 +17,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.linalg.blas import dsyrk as _syrk
 from scipy.linalg.lapack import dgesdd as _gesdd
 from scipy.linalg.lapack import dgesv as _gesv
 from scipy.linalg.lapack import dpotrf as _potrf
@@ -95,25 +96,32 @@ def _chain_scalar(q: Sequence[float], tool_offset_m: float) -> tuple[list, list,
 
     With a_i = 0, T_i = Rz(θ)·Tz(d)·Rx(α) only mixes the previous frame's x and y columns and moves
     along its z, so each step costs a few multiplications (numpy on 3-vectors is ~50× slower here).
+    Joints 1–6 have α = π/2 and joint 7 α = π (the DH table), so the loop needs no branch.
     `q` is a sequence of 7 floats (a list is fastest; an array is converted).
     """
     x0, x1, x2, y0, y1, y2, z0, z1, z2 = 1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0  # base → 0: Rx(π)
     p0 = p1 = p2 = 0.0
     axes, origins = [], []
     cos, sin = math.cos, math.sin
-    values = q.tolist() if isinstance(q, np.ndarray) else q
-    for qi, th0, d, half_pi in zip(values, _THETA0_L, _D_L, _HALF_PI_ROW, strict=True):
+    q0, q1, q2, q3, q4, q5, q6 = q.tolist() if isinstance(q, np.ndarray) else q
+    for qi, (th0, d) in zip((q0, q1, q2, q3, q4, q5), _DH_HALF_PI_ROWS, strict=True):  # α = π/2
         axes.append((z0, z1, z2))
         origins.append((p0, p1, p2))
         th = qi + th0
         c, s = cos(th), sin(th)
         p0, p1, p2 = p0 + d * z0, p1 + d * z1, p2 + d * z2
-        cx0, cx1, cx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
-        sx0, sx1, sx2 = s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2
-        if half_pi:  # α = π/2: x' = c·x + s·y, y' = z, z' = s·x − c·y
-            x0, x1, x2, y0, y1, y2, z0, z1, z2 = cx0, cx1, cx2, z0, z1, z2, sx0, sx1, sx2
-        else:  # α = π: x' = c·x + s·y, y' = s·x − c·y, z' = −z
-            x0, x1, x2, y0, y1, y2, z0, z1, z2 = cx0, cx1, cx2, sx0, sx1, sx2, -z0, -z1, -z2
+        # x' = c·x + s·y, y' = z, z' = s·x − c·y
+        x0, x1, x2, y0, y1, y2, z0, z1, z2 = (c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2, z0, z1, z2,
+                                              s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2)  # fmt: skip
+    axes.append((z0, z1, z2))
+    origins.append((p0, p1, p2))
+    th = q6 + _THETA0_L[6]
+    c, s = cos(th), sin(th)
+    d = _D_L[6]
+    p0, p1, p2 = p0 + d * z0, p1 + d * z1, p2 + d * z2
+    # α = π: x' = c·x + s·y, y' = s·x − c·y, z' = −z
+    x0, x1, x2, y0, y1, y2, z0, z1, z2 = (c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2,
+                                          s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2, -z0, -z1, -z2)  # fmt: skip
     t = tool_offset_m
     return axes, origins, [(x0, x1, x2), (y0, y1, y2), (z0, z1, z2)], [p0 + t * z0, p1 + t * z1, p2 + t * z2]
 
@@ -121,6 +129,9 @@ def _chain_scalar(q: Sequence[float], tool_offset_m: float) -> tuple[list, list,
 _D_L = _D.tolist()
 _THETA0_L = _THETA0.tolist()
 _HALF_PI_ROW = [a == math.pi / 2 for a in _ALPHA.tolist()]
+if _HALF_PI_ROW != [True] * 6 + [False] or _ALPHA[6] != math.pi:
+    raise AssertionError("_chain_scalar assumes α = π/2 for joints 1–6 and α = π for joint 7")
+_DH_HALF_PI_ROWS = tuple(zip(_THETA0_L[:6], _D_L[:6], strict=True))
 
 
 def _transform_from_scalars(cols: list, p: list) -> np.ndarray:
@@ -197,8 +208,7 @@ def dls_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     LU solve (the same x as the SVD route, to rounding; 4× cheaper). Otherwise, the SVD.
     """
     if a.shape == (6, 6):
-        m = a.T @ a
-        m -= _DLS_SIGMA_MIN2_I
+        m = _syrk(1.0, a.T, beta=-1.0, c=_DLS_SIGMA_MIN2_I)  # aᵀa − σ₀²I in one BLAS call (upper triangle)
         if _potrf(m, overwrite_a=1, clean=0)[1] == 0:
             _, _, x, info = _gesv(a, b)
             if info == 0:

@@ -184,18 +184,63 @@ def rotation_integral_bound(n: Sequence[float], *, beta: float, krr: float, spin
 
 
 class HapticStep:
-    """What one control step computed (plain attributes: this is built at up to 1 kHz)."""
+    """What one control step computed (plain attributes: this is built at up to 1 kHz).
 
-    __slots__ = ("n", "omega_base_rad_s", "qd_rad_s", "t_gripper_in_valve", "tau_in_valve_nm", "v", "v_dot")
+    `haptic_step` fills in scalars (`tau_xyz`, `omega_xyz`, `gv_rows`); the arrays τ, ω^R and T_G^V are
+    made from them only when read, so a tick that logs the scalars never builds them.
+    """
+
+    __slots__ = ("_omega", "_t_gv", "_tau", "gv_rows", "n", "omega_xyz", "qd_rad_s", "tau_xyz", "v", "v_dot")
 
     def __init__(self, n, tau_in_valve_nm, omega_base_rad_s, qd_rad_s, v, v_dot, t_gripper_in_valve) -> None:
-        self.t_gripper_in_valve = t_gripper_in_valve  # T_G^V from FK (eq. 29)
+        self._t_gv = np.asarray(t_gripper_in_valve, dtype=float)  # T_G^V from FK (eq. 29)
+        self.gv_rows = self._t_gv[:3].tolist()  # its top three rows, as floats
         self.n = n
-        self.tau_in_valve_nm = tau_in_valve_nm
-        self.omega_base_rad_s = omega_base_rad_s
+        self._tau = np.asarray(tau_in_valve_nm, dtype=float)
+        self.tau_xyz = tuple(self._tau.tolist())
+        self._omega = np.asarray(omega_base_rad_s, dtype=float)
+        self.omega_xyz = tuple(self._omega.tolist())
         self.qd_rad_s = qd_rad_s
         self.v = v
         self.v_dot = v_dot
+
+    @classmethod
+    def _from_scalars(cls, n, tau_xyz, omega_xyz, qd_rad_s, v, v_dot, gv_rows) -> HapticStep:
+        """`haptic_step`'s constructor: tuples of floats, no array until one is asked for."""
+        step = cls.__new__(cls)
+        step.n, step.tau_xyz, step.omega_xyz, step.qd_rad_s = n, tau_xyz, omega_xyz, qd_rad_s
+        step.v, step.v_dot, step.gv_rows = v, v_dot, gv_rows
+        step._tau = step._omega = step._t_gv = None
+        return step
+
+    @property
+    def tau_in_valve_nm(self) -> np.ndarray:
+        """τ after eq. 30, in {V} (N·m)."""
+        if self._tau is None:
+            self._tau = np.array(self.tau_xyz)
+        return self._tau
+
+    @property
+    def omega_base_rad_s(self) -> np.ndarray:
+        """ω^R (eq. 19), in the base frame (rad/s)."""
+        if self._omega is None:
+            self._omega = np.array(self.omega_xyz)
+        return self._omega
+
+    @property
+    def t_gripper_in_valve(self) -> np.ndarray:
+        """T_G^V from FK (eq. 29), 4×4."""
+        if self._t_gv is None:
+            self._t_gv = np.array([*self.gv_rows, (0.0, 0.0, 0.0, 1.0)])
+        return self._t_gv
+
+    def rate_per_beta(self) -> float:
+        """‖τ × z_G‖ = |ż_G|/β for this step (rad/s per unit β): `correction_rate(n, τ, 1.0)`, unchecked.
+
+        n and τ do not depend on β, so a step recomputed at another β has the same value, and the correction
+        rate at any β is β times it (bit for bit: `correction_rate` multiplies this same number by β)."""
+        n1, n2 = self.n
+        return _rate_per_beta(n1, n2, *self.tau_xyz)
 
 
 def haptic_step(
@@ -225,21 +270,20 @@ def haptic_step(
     g01, g11, g21 = r00 * y0 + r10 * y1 + r20 * y2, r01 * y0 + r11 * y1 + r21 * y2, r02 * y0 + r12 * y1 + r22 * y2
     g02, g12, g22 = r00 * z0 + r10 * z1 + r20 * z2, r01 * z0 + r11 * z1 + r21 * z2, r02 * z0 + r12 * z1 + r22 * z2
     dx, dy, dz = px - v0, py - v1, pz - v2
-    t_gv = np.array([
-        [g00, g01, g02, r00 * dx + r10 * dy + r20 * dz],
-        [g10, g11, g12, r01 * dx + r11 * dy + r21 * dz],
-        [g20, g21, g22, r02 * dx + r12 * dy + r22 * dz],
-        [0.0, 0.0, 0.0, 1.0],
-    ])  # fmt: skip
+    gv_rows = (
+        (g00, g01, g02, r00 * dx + r10 * dy + r20 * dz),
+        (g10, g11, g12, r01 * dx + r11 * dy + r21 * dz),
+        (g20, g21, g22, r02 * dx + r12 * dy + r22 * dz),
+    )  # fmt: skip
     if not g22 > 1e-9:
         raise ValueError(f"tool axis has z_V component {g22:.3g}: the gripper does not face the valve")
     n1, n2 = g02 / g22, g12 / g22  # eq. 1, hardware section (kin.misalignment_from_rotation)
-    w0, w1, w2 = _omega_in_valve(n1, n2, t0, t1, 0.0, b)  # eqs. 14–18 on the eq. 30 projection
+    w0, w1, w2 = _omega_in_valve_unrolled(n1, n2, t0, t1, 0.0, b)  # eqs. 14–18 on the eq. 30 projection
     omega_r = (r00 * w0 + r01 * w1 + r02 * w2, r10 * w0 + r11 * w1 + r12 * w2, r20 * w0 + r21 * w1 + r22 * w2)  # eq. 19
     qd = kin.joint_velocities_scalar(cols, omega_r, spin_rate)  # eq. 20
     nd1, nd2 = _n_dot(n1, n2, t0, t1, 0.0, b)
-    return HapticStep((n1, n2), np.array((t0, t1, 0.0)), np.array(omega_r), qd, 0.5 * (n1 * n1 + n2 * n2),
-                      n1 * nd1 + n2 * nd2, t_gv)  # fmt: skip
+    return HapticStep._from_scalars((n1, n2), (t0, t1, 0.0), omega_r, qd, 0.5 * (n1 * n1 + n2 * n2),
+                                    n1 * nd1 + n2 * nd2, gv_rows)  # fmt: skip
 
 
 def _tool_and_jacobian(q_rad: np.ndarray, tool_offset_m: float):
@@ -250,6 +294,8 @@ def _tool_and_jacobian(q_rad: np.ndarray, tool_offset_m: float):
 def _tau_scalars(tau: Sequence[float]) -> tuple[float, float, float]:
     if type(tau) is np.ndarray and tau.shape == (3,):
         t0, t1, t2 = tau.tolist()
+    elif type(tau) is tuple and len(tau) == 3:  # a wrench sample's torque, as the trial passes it
+        t0, t1, t2 = float(tau[0]), float(tau[1]), float(tau[2])
     else:
         t0, t1, t2 = _tau(tau).tolist()
     if not math.isfinite(t0 + t1 + t2):
@@ -276,6 +322,31 @@ def _omega_in_valve(n1: float, n2: float, t0: float, t1: float, t2: float, b: fl
         w0 += 0.5 * c[0]
         w1 += 0.5 * c[1]
         w2 += 0.5 * c[2]
+    return w0, w1, w2
+
+
+def _omega_in_valve_unrolled(n1: float, n2: float, t0: float, t1: float, t2: float,
+                             b: float) -> tuple[float, float, float]:  # fmt: skip
+    """`_omega_in_valve` with its tuples and cross products written out (the control step's form).
+
+    The same floating-point operations in the same order, so the same bits (tests/test_bench.py)."""
+    s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    za, zb, zc = n1 / s, n2 / s, 1.0 / s
+    zda, zdb, zdc = -b * (t1 * zc - t2 * zb), -b * (t2 * za - t0 * zc), -b * (t0 * zb - t1 * za)  # eq. 14
+    norm = math.hypot(zc, zb)
+    yb, yc = zc / norm, -zb / norm  # y = (0, yb, yc)
+    ytdb, ytdc = zdc, -zdb
+    proj = yb * ytdb + yc * ytdc
+    ydb, ydc = (ytdb - yb * proj) / norm, (ytdc - yc * proj) / norm  # eq. 15, ẏ = (0, ydb, ydc)
+    xa, xb, xc = yb * zc - yc * zb, yc * za - 0.0 * zc, 0.0 * zb - yb * za  # x = y × z
+    # ẋ = ẏ × z + y × ż (eq. 16)
+    xda = (ydb * zc - ydc * zb) + (yb * zdc - yc * zdb)
+    xdb = (ydc * za - 0.0 * zc) + (yc * zda - 0.0 * zdc)
+    xdc = (0.0 * zb - ydb * za) + (0.0 * zdb - yb * zda)
+    # ½ Σ r × ṙ over x, y, z (eqs. 17–18), summed in `_omega_in_valve`'s order
+    w0 = 0.0 + 0.5 * (xb * xdc - xc * xdb) + 0.5 * (yb * ydc - yc * ydb) + 0.5 * (zb * zdc - zc * zdb)
+    w1 = 0.0 + 0.5 * (xc * xda - xa * xdc) + 0.5 * (yc * 0.0 - 0.0 * ydc) + 0.5 * (zc * zda - za * zdc)
+    w2 = 0.0 + 0.5 * (xa * xdb - xb * xda) + 0.5 * (0.0 * ydb - yb * 0.0) + 0.5 * (za * zdb - zb * zda)
     return w0, w1, w2
 
 
@@ -387,10 +458,15 @@ def correction_rate(n: Sequence[float], tau: Sequence[float], beta: float) -> fl
     """|ż_G| = β‖τ × z_G‖ (rad/s): how fast the law turns the gripper axis (eq. 14)."""
     n1, n2 = _n(n)
     t0, t1, t2 = _tau(tau).tolist()
+    return _beta(beta) * _rate_per_beta(n1, n2, t0, t1, t2)
+
+
+def _rate_per_beta(n1: float, n2: float, t0: float, t1: float, t2: float) -> float:
+    """‖τ × z_G‖, unchecked (`correction_rate` at β = 1)."""
     s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
     z0, z1, z2 = n1 / s, n2 / s, 1.0 / s
     c = (t1 * z2 - t2 * z1, t2 * z0 - t0 * z2, t0 * z1 - t1 * z0)
-    return _beta(beta) * math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+    return math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
 
 
 def _rate_clamp(beta: float, tau_xy_nm: float, max_rate_rad_s: float) -> float:

@@ -27,11 +27,11 @@ import numpy as np
 from drivers import kinematics as kin
 from drivers.base import Arm, JointState, WrenchSensor
 from drivers.clock import Clock
-from drivers.sim.valve import spin_angle
+from drivers.sim.valve import _spin_angle_scalars
 from drivers.wrench import SensorMountFrame, sensor_to_valve
 from protocols import record
 from protocols.schema import Protocol, Trial
-from runner.control import correction_rate, haptic_step, make_admittance
+from runner.control import haptic_step, make_admittance
 from runner.filters import LowPass
 from runner.log import ProcessTrialLog, TrialLog
 from runner.loop import FixedRateLoop, Tick
@@ -152,7 +152,7 @@ class _TrialRun:
         self.q_cmd: np.ndarray | None = None
         self.result = TrialResult(setup.trial.trial_id, FAILED)
         self.state: JointState | None = None
-        self.torque_v: np.ndarray | None = None
+        self.torque_v: np.ndarray | tuple[float, float, float] | None = None  # the torque on the valve, in {V}
         self.capture = LogCapture()
         self._next_flush_s = FLUSH_EVERY_S
 
@@ -205,7 +205,10 @@ class _TrialRun:
         latest = s.sensor.latest()
         self.torque_v = None
         if latest is not None:
-            _, self.torque_v = sensor_to_valve(np.array(latest.force_n), np.array(latest.torque_nm), s.mount)
+            if s.mount.is_identity:  # sensor_to_valve's identity case, without its two arrays
+                self.torque_v = tuple(latest.torque_nm)
+            else:
+                _, self.torque_v = sensor_to_valve(np.array(latest.force_n), np.array(latest.torque_nm), s.mount)
         reason = (
             self.safety.check_arm(state)
             or self.safety.check_sensor(s.sensor.health(), self.torque_v)
@@ -265,7 +268,7 @@ class _TrialRun:
             if tick.t_s - start > timeout_s:
                 raise TrialAbort(f"{phase}: the arm did not reach its target in {timeout_s:.1f} s")
             limit = self.cap * SPEED_MARGIN
-            self.command(tick, np.clip(MOVE_GAIN_PER_S * err, -limit, limit))
+            self.command(tick, np.minimum(np.maximum(MOVE_GAIN_PER_S * err, -limit), limit))  # np.clip, cheaper
             self.close_tick(tick)
 
     def hold(self, phase: str, seconds: float, action: Callable[[], None]) -> None:
@@ -294,6 +297,7 @@ class _TrialRun:
         )
         t_valve = s.t_valve_in_base
         tool = p.arm.tool_offset_m
+        spin = ctrl.spin_rate_rad_s
         below_since: float | None = None
         t_start: float | None = None
         theta_unwrapped: float | None = None
@@ -302,19 +306,21 @@ class _TrialRun:
             t_start = tick.t_s if t_start is None else t_start
             t_c = tick.t_s - t_start
             self.sense(tick)
-            if self.torque_v is None:
+            tau_v = self.torque_v
+            if tau_v is None:
                 raise TrialAbort("no wrench sample to correct with")
-            tx, ty = float(self.torque_v[0]), float(self.torque_v[1])  # eq. 30 keeps these two
+            tx, ty = float(tau_v[0]), float(tau_v[1])  # eq. 30 keeps these two
             fx, fy = lowpass([tx, ty])
             radius = math.hypot(fx, fy)
             beta = admittance.beta(math.hypot(tx, ty), radius)  # docs/admittance.md
-            step = haptic_step(self.state.q_rad, self.torque_v, t_valve, beta=beta,
-                               spin_rate=ctrl.spin_rate_rad_s, tool_offset_m=tool)  # fmt: skip
-            limited = admittance.limit(beta, correction_rate(step.n, step.tau_in_valve_nm, 1.0))
+            step = haptic_step(self.state.q_rad, tau_v, t_valve, beta=beta, spin_rate=spin, tool_offset_m=tool)
+            # ‖τ × z_G‖ = correction_rate(n, τ, 1.0); n and τ do not depend on β, so a recomputed step has
+            # the same, and the logged rate below is exactly correction_rate(n, τ, β)
+            rate_per_beta = step.rate_per_beta()
+            limited = admittance.limit(beta, rate_per_beta)
             if limited < beta:  # the exact rate bound binds (rare): the step is linear in β only in part
                 beta = limited
-                step = haptic_step(self.state.q_rad, self.torque_v, t_valve, beta=beta,
-                                   spin_rate=ctrl.spin_rate_rad_s, tool_offset_m=tool)  # fmt: skip
+                step = haptic_step(self.state.q_rad, tau_v, t_valve, beta=beta, spin_rate=spin, tool_offset_m=tool)
             n1, n2 = step.n
             if t_c == 0.0:
                 self.safety.set_reference_axis(step.n)
@@ -322,24 +328,25 @@ class _TrialRun:
             if reason:
                 raise TrialAbort(reason)
             self.command(tick, step.qd_rad_s)
-            _, _, theta = spin_angle(step.t_gripper_in_valve[:3, :3])
+            (gx0, _, gz0, _), (gx1, _, gz1, _), (gx2, _, gz2, _) = step.gv_rows  # T_G^V's x and z columns
+            _, _, theta = _spin_angle_scalars(gx0, gx1, gx2, gz0, gz1, gz2)  # spin_angle(T_G^V[:3, :3])
             if theta_unwrapped is None:
                 theta_unwrapped = theta
             else:
                 theta_unwrapped += math.remainder(theta - theta_unwrapped, 2.0 * math.pi)
             tilt_x, tilt_y = kin.tilt_from_n(n1, n2)
-            om = step.omega_base_rad_s
+            tilt_x_deg, tilt_y_deg = math.degrees(tilt_x), math.degrees(tilt_y)
             s.log.write(record.CONTROLLER_STATE, self._log_time(tick.t_ns), {
                 "t_s": tick.t_s, "theta_rad": theta_unwrapped, "n1": n1, "n2": n2,
-                "tilt_x_deg": math.degrees(tilt_x), "tilt_y_deg": math.degrees(tilt_y),
+                "tilt_x_deg": tilt_x_deg, "tilt_y_deg": tilt_y_deg,
                 "tau_x_nm": tx, "tau_y_nm": ty, "V": step.v, "V_dot": step.v_dot, "beta": beta,
-                "omega_base_rad_s": [float(om[0]), float(om[1]), float(om[2])],
+                "omega_base_rad_s": list(step.omega_xyz),
                 "tau_radius_filtered_nm": radius,
-                "correction_rate_rad_s": correction_rate(step.n, step.tau_in_valve_nm, beta),
+                "correction_rate_rad_s": beta * rate_per_beta,
             })  # fmt: skip
             self.close_tick(tick)
             r.final_n = math.hypot(n1, n2)
-            r.final_tilt_x_deg, r.final_tilt_y_deg = math.degrees(tilt_x), math.degrees(tilt_y)
+            r.final_tilt_x_deg, r.final_tilt_y_deg = tilt_x_deg, tilt_y_deg
             r.final_tau_radius_nm = radius
             if stop.torque_radius_nm > 0.0:
                 below = radius < stop.torque_radius_nm

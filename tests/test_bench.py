@@ -21,7 +21,7 @@ from drivers.clock import SimClock
 from drivers.sim import valve
 from drivers.sim.world import SimWrenchSensor
 from protocols.schema import load_protocol
-from runner import bench, cli_bench
+from runner import bench, cli_bench, control
 from runner.control import _haptic_step_reference, haptic_step
 from runner.devices import build_sim
 from runner.filters import LowPass, butter_lowpass_sos
@@ -105,6 +105,80 @@ def test_the_cholesky_shortcut_solves_as_the_svd_does() -> None:
     assert fast_used > 50
     singular = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 0.0])
     assert np.all(np.isfinite(kin.dls_solve(singular, np.ones(6))))  # damped, not a LinAlgError
+
+
+@settings(max_examples=100, deadline=None)
+@given(arrays(np.float64, (7,), elements=st.floats(-3.0, 3.0, allow_nan=False)))
+def test_the_unrolled_chain_is_the_dh_product(q) -> None:
+    """_chain_scalar (joints 1–6 in one branch-free loop, joint 7 written out) against T_i = Rz(θ)·Tz(d)·Rx(α)."""
+
+    def rz(t):
+        c, s = math.cos(t), math.sin(t)
+        return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+
+    def rx(a):
+        c, s = math.cos(a), math.sin(a)
+        return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]])
+
+    t = rx(math.pi)  # base → 0
+    axes, origins = [], []
+    for qi, th0, d, alpha in zip(q, kin._THETA0, kin._D, kin._ALPHA, strict=True):
+        axes.append(t[:3, 2])
+        origins.append(t[:3, 3])
+        t = t @ rz(qi + th0) @ kin.transform(np.eye(3), [0, 0, d]) @ rx(alpha)
+    got_axes, got_origins, cols, p = kin._chain_scalar(q, TOOL)
+    np.testing.assert_allclose(np.array(got_axes), np.array(axes), atol=1e-12)
+    np.testing.assert_allclose(np.array(got_origins), np.array(origins), atol=1e-12)
+    np.testing.assert_allclose(np.array(cols).T, t[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(p, t[:3, 3] + TOOL * t[:3, 2], atol=1e-12)
+
+
+def test_the_one_call_gram_matrix_is_the_matmul() -> None:
+    """dls_solve's aᵀa − σ₀²I by BLAS syrk (upper triangle, what the Cholesky reads) equals the numpy product."""
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        a = rng.normal(size=(6, 6))
+        for m in (a, np.asfortranarray(a)):
+            got = kin._syrk(1.0, m.T, beta=-1.0, c=kin._DLS_SIGMA_MIN2_I)
+            np.testing.assert_allclose(np.triu(got), np.triu(m.T @ m - kin._DLS_SIGMA_MIN2_I), rtol=1e-13, atol=1e-14)
+    np.testing.assert_array_equal(kin._DLS_SIGMA_MIN2_I, kin._DLS_SIGMA_MIN**2 * np.eye(6))  # not overwritten
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-2.0, 2.0), st.floats(-2.0, 2.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0),
+       st.floats(0.01, 2.0))  # fmt: skip
+def test_the_unrolled_omega_is_the_tuple_form_bit_for_bit(n1, n2, t0, t1, t2, b) -> None:
+    assert control._omega_in_valve_unrolled(n1, n2, t0, t1, t2, b) == control._omega_in_valve(n1, n2, t0, t1, t2, b)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    arrays(np.float64, (7,), elements=st.floats(-0.1, 0.1, allow_nan=False)),
+    arrays(np.float64, (3,), elements=st.floats(-0.5, 0.5, allow_nan=False)),
+    st.floats(0.01, 2.0),
+)
+def test_the_step_rate_per_beta_is_correction_rate(grasp, dq, tau, beta) -> None:
+    """The trial logs β·step.rate_per_beta() for correction_rate(n, τ, β): the same bits, at any β (n, τ are
+    independent of β), and a tuple torque (a wrench sample's) gives the step an array gives."""
+    _, _, q, t_valve = grasp
+    kw = {"spin_rate": 0.5, "tool_offset_m": TOOL}
+    step = haptic_step(q + dq, tuple(tau.tolist()), t_valve, beta=beta, **kw)
+    other = haptic_step(q + dq, tau, t_valve, beta=0.5 * beta, **kw)
+    per = step.rate_per_beta()
+    assert per == control.correction_rate(step.n, step.tau_in_valve_nm, 1.0) == other.rate_per_beta()
+    assert beta * per == control.correction_rate(step.n, step.tau_in_valve_nm, beta)
+    assert step.n == other.n and step.tau_xyz == other.tau_xyz
+    same = haptic_step(q + dq, tau, t_valve, beta=beta, **kw)
+    for name in STEP_FIELDS:
+        np.testing.assert_array_equal(np.asarray(getattr(step, name)), np.asarray(getattr(same, name)), err_msg=name)
+    # the scalars the trial reads are the arrays' values
+    assert list(step.omega_xyz) == step.omega_base_rad_s.tolist()
+    assert [list(r) for r in step.gv_rows] == step.t_gripper_in_valve[:3].tolist()
+    assert step.t_gripper_in_valve[3].tolist() == [0.0, 0.0, 0.0, 1.0]
+    ref = _haptic_step_reference(q + dq, tau, t_valve, beta=beta, **kw)  # the public constructor's scalars
+    np.testing.assert_allclose(ref.gv_rows, step.gv_rows, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(ref.omega_xyz, step.omega_xyz, rtol=1e-12, atol=1e-15)
+    assert ref.rate_per_beta() == pytest.approx(per, rel=1e-12, abs=1e-15)
 
 
 def test_the_pinocchio_model_is_the_dh_table() -> None:

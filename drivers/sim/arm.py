@@ -87,16 +87,18 @@ class SimArm:
         q = self._q_target
         goal = self._position_goal
         if goal is not None:  # move toward the target at most at the speed cap
-            step = []
+            q_next, qd = [], []  # one pass: the step, the new target and the rate it implies
             for g, qi, cap in zip(goal, q, self._cap, strict=True):
                 lim = cap * dt
                 e = g - qi
-                step.append(lim if e > lim else (-lim if e < -lim else e))
-            self._qd_actual = [v / dt for v in step]
+                step = lim if e > lim else (-lim if e < -lim else e)
+                q_next.append(qi + step)
+                qd.append(step / dt)
+            self._qd_actual = qd
+            self._q_target = q_next
         else:
             self._qd_actual = self._qd_cmd
-            step = [v * dt for v in self._qd_cmd]
-        self._q_target = [qi + v for qi, v in zip(q, step, strict=True)]
+            self._q_target = [qi + v * dt for qi, v in zip(q, self._qd_cmd, strict=True)]
 
     def _deflection(self) -> list[float]:
         self._update_true_kinematics()
@@ -155,7 +157,7 @@ class SimArm:
         self._advance()
         d = self._deflection()
         q = np.array([qt + di for qt, di in zip(self._q_target, d, strict=True)])
-        return JointState(q_rad=q, qd_rad_s=np.array(self._qd_actual), t_mono_ns=self._t_ns)
+        return JointState(q, np.array(self._qd_actual), self._t_ns)  # q_rad, qd_rad_s, t_mono_ns
 
     def _check_speed(self, qd: list[float]) -> None:
         for j, (v, cap) in enumerate(zip(qd, self._cap, strict=True)):

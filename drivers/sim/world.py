@@ -228,25 +228,24 @@ class SimWrenchSensor:
         return [int(last + (i + 1) * period) for i in range(count)]
 
     def _make(self, t_ns: int, clean: list[float], noise: list[float]) -> WrenchSample:
-        # Scalars: six values per sample do not pay for numpy's per-call overhead.
-        value = [c + b + e for c, b, e in zip(clean, self._bias, noise, strict=True)]
+        # Scalars, written out: six values per sample do not pay for numpy's per-call overhead.
+        (c0, c1, c2, c3, c4, c5), (b0, b1, b2, b3, b4, b5), (e0, e1, e2, e3, e4, e5) = clean, self._bias, noise
+        v0, v1, v2, v3, v4, v5 = c0 + b0 + e0, c1 + b1 + e1, c2 + b2 + e2, c3 + b3 + e3, c4 + b4 + e4, c5 + b5 + e5
         saturated = False
-        if max(map(abs, value[:3])) >= self._limit[0] or max(map(abs, value[3:])) >= self._limit[3]:
+        if max(abs(v0), abs(v1), abs(v2)) >= self._limit[0] or max(abs(v3), abs(v4), abs(v5)) >= self._limit[3]:
+            value = [v0, v1, v2, v3, v4, v5]
             for i, lim in enumerate(self._limit):
                 if value[i] >= lim or value[i] <= -lim:
                     saturated = True
                     value[i] = lim if value[i] > 0 else -lim
+            v0, v1, v2, v3, v4, v5 = value
         if saturated:
             self.saturated_samples += 1
         self._seq += 1
-        return WrenchSample(
-            force_n=(value[0], value[1], value[2]),
-            torque_nm=(value[3], value[4], value[5]),
-            t_mono_ns=t_ns,
-            rdt_sequence=self._seq,
-            ft_sequence=(t_ns - self._t0_ns) * _FT_INTERNAL_RATE_HZ // 1_000_000_000,
-            status=STATUS_SATURATED if saturated else STATUS_OK,
-        )
+        ft_sequence = (t_ns - self._t0_ns) * _FT_INTERNAL_RATE_HZ // 1_000_000_000
+        status = STATUS_SATURATED if saturated else STATUS_OK
+        # positional: force_n, torque_nm, t_mono_ns, rdt_sequence, ft_sequence, status
+        return WrenchSample((v0, v1, v2), (v3, v4, v5), t_ns, self._seq, ft_sequence, status)
 
     def _update(self) -> None:
         now = self._clock.now_ns()
