@@ -5,7 +5,8 @@ Every figure is a median and a p99 over repetitions (for a throughput, higher be
 dict (the `--json` keys); nothing here prints.
 
 Figures and targets (`TARGETS`):
-- control_step_us: one `runner.control.haptic_step` (law + kinematics + the eq. 20 solve), per call;
+- control_step_us: one `runner.control.haptic_step` (law + kinematics + the eq. 20 solve), per call, in
+  the conditions of the trial's loop on the wall clock (`runner.loop.wall_clock_loop`);
 - loop_100hz / loop_1khz: the trial itself (`runner.trial.run_trial`) on the wall clock with the
   simulated arm, every message logged, and the reader taking a simulated Net F/T box that streams
   7000 Hz over loopback from another process (as the real box is another device): |period error|
@@ -689,7 +690,10 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
             work_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="valve-bench-")))
         work = work_dir
         say("control step")
-        out.update(bench_control_step(5_000 if quick else 50_000))
+        from runner.loop import wall_clock_loop
+
+        with wall_clock_loop(rt_priority=True):  # as the trial's loop runs it: heap frozen, SCHED_FIFO if permitted
+            out.update(bench_control_step(5_000 if quick else 50_000))
         say("kinematics (and Pinocchio)")
         figures, skipped = bench_kinematics(5_000 if quick else 50_000)
         out.update(figures)
@@ -707,7 +711,7 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
         out["skipped"].update(skipped)
         say("analysis of the dry run's logs")
         out.update(bench_analysis(logs, 3 if quick else 5))
-        loop_s, side_s = (3.0, 2.0) if quick else (20.0, 20.0)  # seconds of correction (plus ~3.5 s of moves)
+        loop_s, side_s = (2.0, 2.0) if quick else (20.0, 20.0)  # seconds of correction (plus ~3.5 s of moves)
         for rate in (100, 1000):
             say(f"{rate} Hz loop on the wall clock with the 7 kHz box, as valve run runs it")
             out.update(bench_loop(rate, loop_s, work))
