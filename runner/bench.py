@@ -55,6 +55,8 @@ TARGETS: dict[str, tuple[str, float]] = {
     "mcap_write_msgs_per_s": (">=", 100_000.0),
     "analysis_msgs_per_s": (">=", 200_000.0),
 }
+# The wall-clock loops a full run measures (loop_{name}_* keys; the quick run skips the inline writer).
+LOOP_NAMES = ("100hz", "1khz", "1khz_loaded", "1khz_default_sched", "1khz_default_sched_loaded", "1khz_inline_writer")
 # Every key that must be present and finite in a run (the peers' keys come and go with their packages).
 REQUIRED_KEYS: tuple[str, ...] = (
     "control_step_us_median", "control_step_us_p99",
@@ -62,7 +64,8 @@ REQUIRED_KEYS: tuple[str, ...] = (
     "loop_100hz_period_error_median_frac", "loop_100hz_period_error_p99_frac", "loop_100hz_overruns",
     "loop_100hz_ticks", "loop_100hz_compute_p99_s",
     "loop_1khz_period_error_median_frac", "loop_1khz_period_error_p99_frac", "loop_1khz_overruns",
-    "loop_1khz_ticks", "loop_1khz_compute_p99_s", "loop_1khz_loaded_period_error_p99_frac",
+    "loop_1khz_ticks", "loop_1khz_compute_p99_s",
+    "loop_1khz_loaded_period_error_p99_frac",
     "loop_1khz_loaded_overruns", "loop_1khz_default_sched_period_error_p99_frac",
     "loop_1khz_default_sched_loaded_period_error_p99_frac",
     "netft_7khz_lost",
@@ -576,19 +579,22 @@ def bench_loop(
                 result = run_trial(setup)
             stats = reader.stats
             reader_rt = bool(reader.rt_granted)
-    if result.status != "finished":
-        raise RuntimeError(f"the {name} loop trial ended {result.status}: {result.reason}")
+    # A safety trip (a starved receiver's stale sensor, on a loaded machine under the default scheduler) is a
+    # result, not a failure of the benchmark: the figures cover the ticks that ran, and the trip is reported.
     timing = result.timing
+    nan = math.nan
     return {
+        f"loop_{name}_status": result.status,
+        f"loop_{name}_reason": result.reason,
         f"loop_{name}_realtime_granted": bool(granted) and reader_rt,
-        f"loop_{name}_period_error_median_frac": timing["period_error_median_frac"],
-        f"loop_{name}_period_error_p99_frac": timing["period_error_p99_frac"],
-        f"loop_{name}_period_error_max_frac": timing["period_error_max_frac"],
+        f"loop_{name}_period_error_median_frac": timing.get("period_error_median_frac", nan),
+        f"loop_{name}_period_error_p99_frac": timing.get("period_error_p99_frac", nan),
+        f"loop_{name}_period_error_max_frac": timing.get("period_error_max_frac", nan),
         f"loop_{name}_overruns": result.overruns,
         f"loop_{name}_ticks": result.ticks,
         f"loop_{name}_skipped_deadlines": timing.get("skipped_deadlines", 0),
-        f"loop_{name}_compute_median_s": timing["compute_median_s"],
-        f"loop_{name}_compute_p99_s": timing["compute_p99_s"],
+        f"loop_{name}_compute_median_s": timing.get("compute_median_s", nan),
+        f"loop_{name}_compute_p99_s": timing.get("compute_p99_s", nan),
         f"loop_{name}_netft_received": stats.received,
         f"loop_{name}_netft_lost": stats.lost,
         f"loop_{name}_wall_s": result.wall_s,
@@ -744,11 +750,23 @@ def _met(value: Any, op: str, target: float) -> bool | None:
     return value <= target if op == "<=" else value >= target
 
 
+def loop_trips(result: dict[str, Any]) -> dict[str, str]:
+    """{loop name: why its trial did not finish} for the wall-clock loops that tripped (e.g. a stale sensor)."""
+    return {name: f"{result[f'loop_{name}_status']}: {result.get(f'loop_{name}_reason', '')}"
+            for name in LOOP_NAMES
+            if result.get(f"loop_{name}_status", "finished") != "finished"}  # fmt: skip
+
+
 def missing_or_not_finite(result: dict[str, Any]) -> list[str]:
-    """The required keys that are absent or not finite numbers (empty for a complete run)."""
+    """The required keys that are absent or not finite numbers (empty for a complete run). A loop that
+    tripped before its first tick has no timing: its keys are excused, and `loop_trips` names it."""
+    tripped = loop_trips(result)
     bad = []
     for key in REQUIRED_KEYS:
         value = result.get(key)
-        if not (isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)):
+        if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
+            continue
+        loop = max((n for n in LOOP_NAMES if key.startswith(f"loop_{n}_")), key=len, default=None)
+        if loop is None or loop not in tripped or key not in result:
             bad.append(key)
     return bad

@@ -10,6 +10,7 @@ from typing import Any
 import typer
 from rich.table import Table
 
+from runner.bench import loop_trips
 from runner.ui import console
 
 # What the table shows, in order: (key, label, format). Every key is also in --json.
@@ -72,6 +73,8 @@ def render(result: dict[str, Any]) -> None:
         console.print(f"{key}: {_fmt(value, '.2f')}", highlight=False)
     for peer, why in result.get("skipped", {}).items():
         console.print(f"[yellow]skipped {peer}:[/] {why}", highlight=False)
+    for name, why in loop_trips(result).items():  # the figures above cover the ticks before the trip
+        console.print(f"[yellow]loop_{name} tripped:[/] {why}", highlight=False)
 
 
 def bench(

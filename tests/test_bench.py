@@ -319,6 +319,10 @@ def test_valve_bench_quick_reports_every_figure(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     data = json.loads(out.read_text())
     assert bench.missing_or_not_finite(data) == []
+    for name in bench.LOOP_NAMES[:5]:  # every wall-clock loop of the quick run says how its trial ended
+        assert data[f"loop_{name}_status"] in ("finished", "aborted"), name
+    for name in bench.loop_trips(data):
+        assert f"loop_{name} tripped" in result.output
     assert set(data["targets"]) == set(bench.TARGETS)
     for key in bench.TARGETS:
         assert key in result.output
@@ -336,3 +340,18 @@ def test_the_cli_starts_without_the_plotting_and_signal_libraries() -> None:
     code = ("import sys, runner.cli; heavy = {'matplotlib', 'scipy.signal', 'pandas'} & set(sys.modules); "
             "assert not heavy, sorted(heavy)")  # fmt: skip
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
+
+
+def test_a_loop_that_tripped_is_reported_not_counted_missing() -> None:
+    """A trip before the first tick leaves that loop without timing: excused, and named by loop_trips."""
+    complete = dict.fromkeys(bench.REQUIRED_KEYS, 1.0)
+    assert bench.missing_or_not_finite(complete) == [] and bench.loop_trips(complete) == {}
+    tripped = {**complete, "loop_1khz_loaded_status": "aborted", "loop_1khz_loaded_reason": "wrench sensor: stale",
+               "loop_1khz_loaded_period_error_p99_frac": math.nan}  # fmt: skip
+    assert bench.missing_or_not_finite(tripped) == []
+    assert bench.loop_trips(tripped) == {"1khz_loaded": "aborted: wrench sensor: stale"}
+    # a NaN without a trip is still a hole, and so is a key that is not there at all
+    assert bench.missing_or_not_finite({**complete, "loop_1khz_period_error_p99_frac": math.nan}) == [
+        "loop_1khz_period_error_p99_frac"]
+    del tripped["loop_1khz_loaded_period_error_p99_frac"]
+    assert bench.missing_or_not_finite(tripped) == ["loop_1khz_loaded_period_error_p99_frac"]
