@@ -6,20 +6,31 @@ thread starves every normal thread of its machine while it computes, so all the 
 run go real-time together, ordered so that the ones the loop depends on can always preempt it:
 
   PRIORITY_ARM_STREAM (70)  the Kortex streaming thread: sends the setpoints and stops the arm when the
-                            loop's commands stop coming (the host watchdog); it must run even if the loop spins
+                            loop's commands stop coming (the host watchdog): it gets the CPU even while
+                            the loop computes
   PRIORITY_SENSOR (60)      the Net F/T receiver: wakes for each datagram, takes it off the socket, sleeps
   PRIORITY_LOOP (50)        the trial's control loop
 
 Each of them sleeps most of each period, so none can starve the others; the kernel's RT throttling
 (sched_rt_runtime_us, 95 % by default) still leaves the rest of the machine a share if one misbehaves.
+
+The ladder ranks the threads for the CPU, not for the GIL. A thread that wakes while another holds the
+GIL waits until that one sleeps, or for the switch interval (runner.loop.wall_clock_loop makes it
+0.5 ms). A normal-priority thread of the process that holds the GIL while it is descheduled (a
+library's own thread: kortex_api's transport, the in-process simulated box of `--sensor netft-sim`)
+holds up the real-time ones until it runs again. That fails safe (feedback loss and a stale sensor both
+stop the trial) but can end a trial on a very busy host.
 Without the privilege (root or CAP_SYS_NICE) nothing changes and the caller is told so. Linux only.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 from collections.abc import Iterator
+
+log = logging.getLogger(__name__)
 
 PRIORITY_LOOP = 50
 PRIORITY_SENSOR = 60
@@ -66,4 +77,9 @@ def fifo_while(priority: int) -> Iterator[bool]:
     try:
         yield True
     finally:
-        os.sched_setscheduler(0, old_policy, old_param)
+        # Back with the reset-on-fork flag kept: a thread granted SCHED_FIFO by an rtprio limit (no
+        # CAP_SYS_NICE) may not clear it (EPERM), and for the default scheduler it changes nothing.
+        try:
+            os.sched_setscheduler(0, old_policy | getattr(os, "SCHED_RESET_ON_FORK", 0), old_param)
+        except OSError as exc:
+            log.warning("could not give the thread back its scheduling policy %d: %s", old_policy, exc)

@@ -22,7 +22,7 @@ from drivers.sim.netft_server import SimNetFTServer
 from protocols import record
 from protocols.schema import load_protocol
 from runner.devices import HardwareRig, RigSpec, SimRig
-from runner.loop import wall_clock_loop
+from runner.loop import GIL_SWITCH_INTERVAL_S, wall_clock_loop
 from runner.session import TrialJob, execute_trial, trial_meta
 
 LOOPBACK = "127.0.0.1"
@@ -135,13 +135,16 @@ def test_rigs_ask_for_the_ladder_only_when_told_to() -> None:
     assert SimRig(protocol, realtime=True, rt_priority=True).trial_devices(trial).rt_priority is True
 
 
-def test_wall_clock_loop_freezes_the_heap_and_thaws_it() -> None:
+def test_wall_clock_loop_freezes_the_heap_shortens_the_gil_interval_and_restores_both() -> None:
     import gc
 
+    before = sys.getswitchinterval()
     with wall_clock_loop(rt_priority=False) as granted:
         assert granted is None
         assert gc.get_freeze_count() > 0
+        assert sys.getswitchinterval() == pytest.approx(min(before, GIL_SWITCH_INTERVAL_S))
     assert gc.get_freeze_count() == 0
+    assert sys.getswitchinterval() == before
 
 
 @pytest.mark.parametrize("rt_priority", [True, False])
@@ -163,3 +166,36 @@ def test_a_wall_clock_trial_logs_how_its_loop_was_scheduled(tmp_path: Path, rt_p
     else:
         assert len(loop_lines) == 1 and "not permitted" in loop_lines[0]
     assert _policy_of_current_thread()[0] == os.SCHED_OTHER  # the test's thread is given back its policy
+
+
+@pytest.mark.skipif(not rt.supported(), reason="Linux only")
+def test_giving_the_policy_back_keeps_reset_on_fork_and_never_raises(monkeypatch, caplog) -> None:
+    """Linux lets a thread granted SCHED_FIFO by an rtprio limit (no CAP_SYS_NICE) set SCHED_RESET_ON_FORK
+    but not clear it: the restore must keep the flag, and a refused restore is logged, not raised (it
+    runs after the trial, on the way out)."""
+    flag = os.SCHED_RESET_ON_FORK
+    calls: list[int] = []
+    state = {"policy": os.SCHED_OTHER}
+
+    def fake_set(pid, policy, param):
+        calls.append(policy)
+        if state["policy"] & flag and not policy & flag:
+            raise PermissionError(1, "Operation not permitted")  # the kernel's rule for unprivileged threads
+        state["policy"] = policy
+
+    monkeypatch.setattr(os, "sched_setscheduler", fake_set)
+    monkeypatch.setattr(os, "sched_getscheduler", lambda pid: state["policy"])
+    monkeypatch.setattr(os, "sched_getparam", lambda pid: os.sched_param(0))
+    with rt.fifo_while(rt.PRIORITY_LOOP) as granted:
+        assert granted is True
+    assert calls == [os.SCHED_FIFO | flag, os.SCHED_OTHER | flag]
+    assert state["policy"] == os.SCHED_OTHER | flag
+
+    def refuse(pid, policy, param):
+        if policy & ~flag == os.SCHED_OTHER:
+            raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    with rt.fifo_while(rt.PRIORITY_LOOP) as granted:
+        assert granted is True
+    assert "could not give the thread back" in caplog.text
