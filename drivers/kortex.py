@@ -498,13 +498,13 @@ class _Periodic:
         return not self._thread.is_alive()
 
     def _run(self) -> None:
-        if self._rt_priority is not None:
-            self.rt_granted = rt.make_current_thread_fifo(self._rt_priority)
-            if not self.rt_granted:
-                log.warning("%s: SCHED_FIFO %d not permitted; it runs under the default scheduler",
-                            self._thread.name, self._rt_priority)  # fmt: skip
-        next_t = time.monotonic()
         try:
+            if self._rt_priority is not None:
+                self.rt_granted = rt.make_current_thread_fifo(self._rt_priority)
+                if not self.rt_granted:
+                    log.warning("%s: SCHED_FIFO %d not permitted; it runs under the default scheduler",
+                                self._thread.name, self._rt_priority)  # fmt: skip
+            next_t = time.monotonic()
             while not self._stop.is_set():
                 if not self._step():
                     return

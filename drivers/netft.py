@@ -308,10 +308,12 @@ class NetFTStats:
     received counts every well-formed record, duplicates and out-of-order ones included; the
     consumer got `received - duplicates - out_of_order` of them. lost counts rdt_sequence numbers
     skipped over (mod 2^32); a late record is dropped, so it stays counted as lost and also as
-    out_of_order. status_errors includes saturations. restart_gap counts the records a restart of the
-    stream (a lease renewal, a bias, a silence restart) left out: rdt_sequence starts again at 1 there,
-    so only ft_sequence (the box's 7000 Hz clock, never reset) shows them — e.g. a buffered box that drops
-    its half-filled datagram when the start request arrives. They are holes in the data, not network loss.
+    out_of_order. status_errors includes saturations. restart_gap counts the records due between the last
+    record of a stream and the first of the next one (after a lease renewal, a bias, a silence restart)
+    that neither delivered: rdt_sequence starts again at 1 there, so only ft_sequence (the box's 7000 Hz
+    clock, never reset) shows them. Whatever lost them (a buffered box dropping its half-filled datagram
+    at the start request, the network, the outage a silence restart followed), they are holes in the data
+    that `lost` cannot see. A stream someone else restarted (a resync) is not counted.
     """
 
     received: int
@@ -643,12 +645,12 @@ class NetFTReader:
     # Receiver thread ---------------------------------------------------------------------------
     def _receive_loop(self) -> None:
         self.receiver_native_id = threading.get_native_id()
-        if self._rt_priority is not None:  # above the control loop's (drivers/rt.py): never starved by it
-            self.rt_granted = rt.make_current_thread_fifo(self._rt_priority)
-            if not self.rt_granted:
-                log.warning("Net F/T receiver: SCHED_FIFO %d not permitted; it runs under the default scheduler",
-                            self._rt_priority)  # fmt: skip
         try:
+            if self._rt_priority is not None:  # above the control loop's (drivers/rt.py): never starved by it
+                self.rt_granted = rt.make_current_thread_fifo(self._rt_priority)
+                if not self.rt_granted:
+                    log.warning("Net F/T receiver: SCHED_FIFO %d not permitted; it runs under the default "
+                                "scheduler", self._rt_priority)  # fmt: skip
             self._receive()
         except BaseException as exc:  # surfaced through health() and start()
             if self._running:

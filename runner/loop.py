@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -124,6 +125,9 @@ class FixedRateLoop:
         return self._streak
 
 
+GIL_SWITCH_INTERVAL_S = 0.0005  # in a wall-clock trial: a waiting thread gets the GIL within half a 1 kHz frame
+
+
 def realtime_priority(priority: int = rt.PRIORITY_LOOP) -> contextlib.AbstractContextManager[bool]:
     """The calling thread (a wall-clock loop's) under SCHED_FIFO while inside; yields whether it was granted.
 
@@ -142,12 +146,19 @@ def wall_clock_loop(rt_priority: bool) -> Iterator[bool | None]:
       collector (gc.freeze): a full collection over it stalled a 1 kHz tick by 13 ms; with it frozen, a
       collection visits only what the loop itself made.
     - With `rt_priority`, the calling thread under SCHED_FIFO (`realtime_priority`).
+    - The GIL's switch interval at GIL_SWITCH_INTERVAL_S: SCHED_FIFO ranks the threads for the CPU, not
+      for the GIL. A thread that wakes (the sensor's receiver, the arm's 1 kHz streaming thread) while
+      the loop computes waits for the loop to sleep, or at most this long before the loop must hand the
+      GIL over (Python's default, 5 ms, is five 1 kHz frames).
     Yields whether SCHED_FIFO was granted, None when it was not asked for.
     """
     gc.collect()
     gc.freeze()
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(min(interval, GIL_SWITCH_INTERVAL_S))
     try:
         with realtime_priority() if rt_priority else contextlib.nullcontext(None) as granted:
             yield granted
     finally:
+        sys.setswitchinterval(interval)
         gc.unfreeze()
