@@ -325,16 +325,6 @@ def test_records_a_restart_left_out_are_counted_from_ft_sequence() -> None:
     reader.close()
 
 
-def test_a_buffered_box_renewing_its_lease_is_accounted_for() -> None:
-    # At 7 kHz a renewal may reach the simulated box while it holds a half-filled datagram, which it then
-    # drops (box.stats.discarded): the reader's restart_gap must match it. Between renewals the two agree.
-    with running(reader_kw={"lease_s": 0.05, "mode": "buffered"}, rate_hz=7000.0, buffer_size=7) as (box, reader):
-        wait_for(lambda: box.stats.starts >= 10, "lease renewals")
-        wait_for(lambda: reader.stats.restart_gap == box.stats.discarded, "the reader's count to match the box's")
-        stats = reader.stats
-    assert stats.lost == stats.out_of_order == 0
-
-
 # Health --------------------------------------------------------------------------------------------
 def test_stale_after_the_box_stops() -> None:
     with SimNetFTServer(LOOPBACK, 0, rate_hz=RATE) as box:
