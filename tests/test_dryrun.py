@@ -268,3 +268,20 @@ def test_planned_poses_respect_joint_limits() -> None:
             assert math.degrees(kin.tilt_from_n(*kin.misalignment_from_rotation(t_gv[:3, :3]))[1]) == pytest.approx(
                 trial.case.tilt_y0_deg, abs=1e-3
             )
+
+
+def test_the_unattended_dry_run_does_not_wait_for_a_valve_change(tmp_path: Path) -> None:
+    """Three trials at valve A on two workers: A3 starts when A1 ends, so B1 starts (when A2 ends) while A3
+    still runs. On a rig a person moves the valve between them, so there the session waits; here the
+    workers are simulated rigs and nobody moves anything. The valve prompt is still asked and logged."""
+    out = tmp_path / "session"
+    sets = ["grid.tilt_y0_deg=[-5.0,5.0,10.0]", "controller.duration_s=2"]
+    res = CliRunner().invoke(app, ["run", str(HARDWARE), "--sim", "--out", str(out), "--limit", "4", "--jobs", "2",
+                                   "--yes", *[a for s in sets for a in ("--set", s)]])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    journal = [json.loads(line) for line in (out / "journal.jsonl").read_text().splitlines()]
+    events = [(j["state"], j["trial_id"]) for j in journal]
+    a3, b1 = "A_tx+0_ty+10_r0", "B_tx+0_ty-5_r0"
+    assert events.index(("started", b1)) < events.index(("finished", a3))
+    prompts = [j for j in journal if j["state"] == "prompt" and j.get("trial") == b1]
+    assert prompts and "position B" in prompts[0]["reason"]  # the valve prompt was asked (and answered by --yes)
