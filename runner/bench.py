@@ -99,6 +99,24 @@ def _spread(prefix: str, values: list[float], *, higher_is_better: bool = False,
     return {f"{prefix}{unit}_median": percentile(values, 50.0), f"{prefix}{unit}_p99": tail}
 
 
+def steal_s() -> float:
+    """CPU time the hypervisor gave to others while this VM's vCPUs wanted it (/proc/stat "steal", all
+    CPUs, in s); NaN where it is not reported. No scheduling inside the VM can win that time back, so a
+    loop figure measured while steal grew says more about the host than about the loop."""
+    with contextlib.suppress(OSError, ValueError):
+        return steal_from_proc_stat(Path("/proc/stat").read_text(), os.sysconf("SC_CLK_TCK"))
+    return math.nan
+
+
+def steal_from_proc_stat(text: str, ticks_per_s: int) -> float:
+    """The "steal" column of /proc/stat's aggregate line (user nice system idle iowait irq softirq steal …)."""
+    for line in text.splitlines():
+        fields = line.split()
+        if fields and fields[0] == "cpu" and len(fields) > 8:
+            return int(fields[8]) / ticks_per_s
+    return math.nan
+
+
 def machine() -> dict[str, Any]:
     """What the figures were measured on (and how busy it was)."""
     import numpy as np
@@ -567,6 +585,7 @@ def bench_loop(
     devices = build_sim(protocol, trial, clock, q0_rad=q_pre)
     path = work / f"loop-{name}-{writer}.mcap"
     load = busy_core() if loaded else contextlib.nullcontext()
+    steal0 = steal_s()
     with netft_box() as box, load:
         reader = NetFTReader(LOOPBACK, port=box["port"], http_port=box["http_port"], rdt_rate_hz=NETFT_RATE_HZ,
                              stale_after_s=max(protocol.safety.sensor_stale_s, 1.5 / rate_hz),
@@ -598,6 +617,7 @@ def bench_loop(
         f"loop_{name}_netft_received": stats.received,
         f"loop_{name}_netft_lost": stats.lost,
         f"loop_{name}_wall_s": result.wall_s,
+        f"loop_{name}_steal_s": steal_s() - steal0,  # the host's, not ours: see steal_s()
     }
 
 
@@ -690,6 +710,7 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
     """All figures (see the module doc). `quick` keeps the run under a minute on this machine."""
     say = progress or (lambda text: None)
     out: dict[str, Any] = {"quick": quick, "machine": machine(), "skipped": {}}
+    steal0 = steal_s()
     t_start = time.perf_counter()
     with contextlib.ExitStack() as stack:
         if work_dir is None:
@@ -740,6 +761,7 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
     out["targets"] = {key: {"target": f"{op} {value:g}", "value": out.get(key), "met": _met(out.get(key), op, value)}
                       for key, (op, value) in TARGETS.items()}  # fmt: skip
     out["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else []
+    out["machine"]["steal_s"] = steal_s() - steal0  # CPU time the hypervisor took during the whole run
     out["bench_wall_s"] = time.perf_counter() - t_start
     return out
 

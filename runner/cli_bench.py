@@ -73,6 +73,11 @@ def render(result: dict[str, Any]) -> None:
         console.print(f"{key}: {_fmt(value, '.2f')}", highlight=False)
     for peer, why in result.get("skipped", {}).items():
         console.print(f"[yellow]skipped {peer}:[/] {why}", highlight=False)
+    steals = {k[5:-8]: v for k, v in result.items() if k.startswith("loop_") and k.endswith("_steal_s")}
+    stolen = {name: v for name, v in steals.items() if isinstance(v, float) and v >= 0.05}
+    if stolen:  # the hypervisor took the CPU: no scheduling inside the VM wins that back
+        console.print("[yellow]the host stole CPU time during[/] " + ", ".join(
+            f"loop_{name} ({v:.2f} s)" for name, v in stolen.items()), highlight=False)
     for name, why in loop_trips(result).items():  # the figures above cover the ticks before the trip
         console.print(f"[yellow]loop_{name} tripped:[/] {why}", highlight=False)
 

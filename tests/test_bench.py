@@ -355,3 +355,11 @@ def test_a_loop_that_tripped_is_reported_not_counted_missing() -> None:
         "loop_1khz_period_error_p99_frac"]
     del tripped["loop_1khz_loaded_period_error_p99_frac"]
     assert bench.missing_or_not_finite(tripped) == ["loop_1khz_loaded_period_error_p99_frac"]
+
+
+def test_steal_is_read_from_the_aggregate_cpu_line() -> None:
+    stat = ("cpu  469770 0 42747 636285 3027 0 7970 382 0 0\n"
+            "cpu0 192694 0 16580 365626 726 0 4299 205 0 0\n")  # fmt: skip
+    assert bench.steal_from_proc_stat(stat, 100) == 3.82
+    assert math.isnan(bench.steal_from_proc_stat("cpu0 1 2 3 4 5 6 7 8\n", 100))  # no aggregate line
+    assert math.isnan(bench.steal_from_proc_stat("cpu  1 2 3 4\n", 100))  # a kernel without the column
