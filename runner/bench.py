@@ -560,12 +560,14 @@ def bench_loop(
     rt_priority: bool = True,
     loaded: bool = False,
     name: str | None = None,
+    box: dict[str, Any] | None = None,
 ) -> dict[str, float]:
     """One trial of the paper grid (correction of `duration_s`) on the wall clock, as `valve run` runs it on
     the hardware: simulated arm, the reader on a 7 kHz simulated box in another process, every sample and
     state logged (`writer`: "process" for ProcessTrialLog, "inline" for TrialLog), and with `rt_priority`
     the loop thread and the reader's receiver under SCHED_FIFO (drivers/rt.py), when permitted. `loaded`:
-    another process keeps a core busy meanwhile. The arm starts at the pre-grasp pose.
+    another process keeps a core busy meanwhile. The arm starts at the pre-grasp pose. `box`: a running
+    `netft_box()`'s ports, to share one box between loops (each loop's reader starts its own stream).
     Keys are loop_{name}_*; name defaults to "100hz" / "1khz"."""
     from drivers.clock import MonotonicClock
     from drivers.netft import NetFTReader
@@ -586,7 +588,7 @@ def bench_loop(
     path = work / f"loop-{name}-{writer}.mcap"
     load = busy_core() if loaded else contextlib.nullcontext()
     steal0 = steal_s()
-    with netft_box() as box, load:
+    with netft_box() if box is None else contextlib.nullcontext(box) as box, load:
         reader = NetFTReader(LOOPBACK, port=box["port"], http_port=box["http_port"], rdt_rate_hz=NETFT_RATE_HZ,
                              stale_after_s=max(protocol.safety.sensor_stale_s, 1.5 / rate_hz),
                              rt_priority=PRIORITY_SENSOR if rt_priority else None)  # fmt: skip
@@ -737,25 +739,27 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
         out.update(figures)
         out["skipped"].update(skipped)
         say("analysis of the dry run's logs")
-        out.update(bench_analysis(logs, 3 if quick else 5))
-        loop_s, side_s = (2.0, 2.0) if quick else (20.0, 20.0)  # seconds of correction (plus ~3.5 s of moves)
-        for rate in (100, 1000):
-            say(f"{rate} Hz loop on the wall clock with the 7 kHz box, as valve run runs it")
-            out.update(bench_loop(rate, loop_s, work))
-        say("1 kHz loop with another process keeping a core busy")
-        out.update(bench_loop(1000, side_s, work, loaded=True, name="1khz_loaded"))
-        say("1 kHz loop under the default scheduler (--no-rt-priority), idle and loaded")
-        out.update(bench_loop(1000, side_s, work, rt_priority=False, name="1khz_default_sched"))
-        out.update(bench_loop(1000, side_s, work, rt_priority=False, loaded=True, name="1khz_default_sched_loaded"))
-        if not quick:
-            say("1 kHz loop with the log written in the loop's thread (for comparison)")
-            out.update(bench_loop(1000, loop_s, work, writer="inline", name="1khz_inline_writer"))
+        out.update(bench_analysis(logs[:6] if quick else logs, 2 if quick else 5))  # quick: a third of the logs
+        loop_s, side_s = (1.5, 1.0) if quick else (20.0, 20.0)  # seconds of correction (plus ~3.5 s of moves)
+        with netft_box() as box:  # one box process for every loop (stopped before the Net F/T benches)
+            for rate in (100, 1000):
+                say(f"{rate} Hz loop on the wall clock with the 7 kHz box, as valve run runs it")
+                out.update(bench_loop(rate, loop_s, work, box=box))
+            say("1 kHz loop with another process keeping a core busy")
+            out.update(bench_loop(1000, side_s, work, loaded=True, name="1khz_loaded", box=box))
+            say("1 kHz loop under the default scheduler (--no-rt-priority), idle and loaded")
+            out.update(bench_loop(1000, side_s, work, rt_priority=False, name="1khz_default_sched", box=box))
+            out.update(bench_loop(1000, side_s, work, rt_priority=False, loaded=True, name="1khz_default_sched_loaded",
+                                  box=box))  # fmt: skip
+            if not quick:
+                say("1 kHz loop with the log written in the loop's thread (for comparison)")
+                out.update(bench_loop(1000, loop_s, work, writer="inline", name="1khz_inline_writer", box=box))
         say("Net F/T at 7 kHz (runner.bench_netft)")
         figures, skipped = bench_netft_lost(quick, 3.0 if quick else 30.0)
         out.update(figures)
         out["skipped"].update(skipped)
         say("Net F/T reader and the NetFT package")
-        figures, skipped = bench_netft_peer(2.0 if quick else 10.0)
+        figures, skipped = bench_netft_peer(1.0 if quick else 10.0)
         out.update(figures)
         out["skipped"].update(skipped)
     out["targets"] = {key: {"target": f"{op} {value:g}", "value": out.get(key), "met": _met(out.get(key), op, value)}
