@@ -274,14 +274,13 @@ class KortexConfig:
     session_inactivity_timeout_ms: int = 60000  # as in Kinova's examples
     connection_inactivity_timeout_ms: int = 2000
     # SCHED_FIFO priority of the streaming thread (it also trips the host watchdog): above the control
-    # loop's, so a loop that spins cannot keep it from stopping the arm (drivers/rt.py). None: default scheduler.
+    # loop's, so a busy loop cannot keep it off the CPU (drivers/rt.py; the GIL is not ranked). None: default scheduler.
     rt_priority: int | None = None
 
     def __post_init__(self) -> None:
         self._check_caps()
         self._check_limits()
-        if self.rt_priority is not None and not 1 <= self.rt_priority <= 99:
-            raise ValueError(f"KortexConfig.rt_priority = {self.rt_priority!r}: 1–99 (SCHED_FIFO) or None")
+        rt.check_priority("KortexConfig.rt_priority", self.rt_priority)
         positive = (
             "position_margin_rad",
             "watchdog_s",
@@ -499,11 +498,7 @@ class _Periodic:
 
     def _run(self) -> None:
         try:
-            if self._rt_priority is not None:
-                self.rt_granted = rt.make_current_thread_fifo(self._rt_priority)
-                if not self.rt_granted:
-                    log.warning("%s: SCHED_FIFO %d not permitted; it runs under the default scheduler",
-                                self._thread.name, self._rt_priority)  # fmt: skip
+            self.rt_granted = rt.enter_fifo(self._rt_priority, self._thread.name)
             next_t = time.monotonic()
             while not self._stop.is_set():
                 if not self._step():

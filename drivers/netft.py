@@ -405,8 +405,7 @@ class NetFTReader:
         self._restart_after_s = restart_after_s
         self._ft_stall_limit = ft_stall_limit
         self._io_timeout_s = io_timeout_s
-        if rt_priority is not None and not 1 <= rt_priority <= 99:
-            raise ValueError(f"rt_priority must be 1–99 (SCHED_FIFO) or None, got {rt_priority}")
+        rt.check_priority("rt_priority", rt_priority)
         self._rt_priority = rt_priority
         # Whether the receiver thread runs under SCHED_FIFO (None: not asked for, or not started yet).
         self.rt_granted: bool | None = None
@@ -646,11 +645,7 @@ class NetFTReader:
     def _receive_loop(self) -> None:
         self.receiver_native_id = threading.get_native_id()
         try:
-            if self._rt_priority is not None:  # above the control loop's (drivers/rt.py): never starved by it
-                self.rt_granted = rt.make_current_thread_fifo(self._rt_priority)
-                if not self.rt_granted:
-                    log.warning("Net F/T receiver: SCHED_FIFO %d not permitted; it runs under the default "
-                                "scheduler", self._rt_priority)  # fmt: skip
+            self.rt_granted = rt.enter_fifo(self._rt_priority, "Net F/T receiver")  # above the loop's (drivers/rt.py)
             self._receive()
         except BaseException as exc:  # surfaced through health() and start()
             if self._running:

@@ -56,6 +56,23 @@ def make_current_thread_fifo(priority: int) -> bool:
     return True
 
 
+def check_priority(name: str, priority: int | None) -> None:
+    """A SCHED_FIFO priority setting: 1–99, or None for the default scheduler; ValueError naming it."""
+    if priority is not None and not 1 <= priority <= 99:
+        raise ValueError(f"{name} = {priority!r}: 1–99 (SCHED_FIFO) or None")
+
+
+def enter_fifo(priority: int | None, who: str) -> bool | None:
+    """What a driver's own thread calls first: SCHED_FIFO at `priority` for it (None: not asked for, and
+    nothing changes). Returns whether it was granted (None when not asked for); a refusal is logged."""
+    if priority is None:
+        return None
+    granted = make_current_thread_fifo(priority)
+    if not granted:
+        log.warning("%s: SCHED_FIFO %d not permitted; it runs under the default scheduler", who, priority)
+    return granted
+
+
 def thread_policy(native_id: int) -> tuple[int, int]:
     """(policy, priority) of a thread of this process, by its native id (threading.get_native_id());
     the policy without the SCHED_RESET_ON_FORK flag."""
