@@ -128,16 +128,6 @@ class FixedRateLoop:
 GIL_SWITCH_INTERVAL_S = 0.0005  # in a wall-clock trial: a waiting thread gets the GIL within half a 1 kHz frame
 
 
-def realtime_priority(priority: int = rt.PRIORITY_LOOP) -> contextlib.AbstractContextManager[bool]:
-    """The calling thread (a wall-clock loop's) under SCHED_FIFO while inside; yields whether it was granted.
-
-    The loop's place in the priority ladder of drivers/rt.py: the sensor's receiver thread and the arm's
-    streaming thread run above it, so the loop never starves what it depends on. Without the privilege
-    (CAP_SYS_NICE) nothing changes. Linux only.
-    """
-    return rt.fifo_while(priority)
-
-
 @contextlib.contextmanager
 def wall_clock_loop(rt_priority: bool) -> Iterator[bool | None]:
     """What a loop on the wall clock runs inside (the trial's, in `valve run` and in `valve bench`).
@@ -145,7 +135,8 @@ def wall_clock_loop(rt_priority: bool) -> Iterator[bool | None]:
     - The heap that exists before the loop (modules, numpy, the protocol) is frozen out of the cyclic
       collector (gc.freeze): a full collection over it stalled a 1 kHz tick by 13 ms; with it frozen, a
       collection visits only what the loop itself made.
-    - With `rt_priority`, the calling thread under SCHED_FIFO (`realtime_priority`).
+    - With `rt_priority`, the calling thread under SCHED_FIFO at rt.PRIORITY_LOOP, below the sensor's
+      receiver and the arm's streaming thread (drivers/rt.py); without the privilege nothing changes.
     - The GIL's switch interval at GIL_SWITCH_INTERVAL_S: SCHED_FIFO ranks the threads for the CPU, not
       for the GIL. A thread that wakes (the sensor's receiver, the arm's 1 kHz streaming thread) while
       the loop computes waits for the loop to sleep, or at most this long before the loop must hand the
@@ -157,7 +148,7 @@ def wall_clock_loop(rt_priority: bool) -> Iterator[bool | None]:
     interval = sys.getswitchinterval()
     sys.setswitchinterval(min(interval, GIL_SWITCH_INTERVAL_S))
     try:
-        with realtime_priority() if rt_priority else contextlib.nullcontext(None) as granted:
+        with rt.fifo_while(rt.PRIORITY_LOOP) if rt_priority else contextlib.nullcontext(None) as granted:
             yield granted
     finally:
         sys.setswitchinterval(interval)
