@@ -558,7 +558,6 @@ class SessionRunner:
         self.jobs = max(1, jobs)
         self.observer = observer or SessionObserver()
         self._inflight: dict[str, Trial] = {}
-        self._unattended = False  # the pool of simulated rigs: no person waits on an idle rig
         self._devices_meta: dict[str, str] | None = None
 
     # -- the loop -----------------------------------------------------------------------------
@@ -604,7 +603,7 @@ class SessionRunner:
             # A prompt waits for the running trials: the person acts on an idle rig. In the unattended dry
             # run (a pool of simulated rigs, prompts answered by AutoOperator) nobody moves a valve, so the
             # next valve's trials start as soon as a worker is free.
-            if (st.trip is not None or (new_valve and not self._unattended)) and st.running:
+            if (st.trip is not None or (new_valve and not isinstance(executor, _Pool))) and st.running:
                 return ""
             preamble: list[tuple[str, str]] = []  # prompts before the log opens: written first in it
             if st.trip is not None:
@@ -656,7 +655,6 @@ class SessionRunner:
         if not parallel:
             self.jobs = 1
             return _Inline(self._run_inline)
-        self._unattended = True
         return _Pool(self.jobs)
 
     # -- prompts ------------------------------------------------------------------------------
