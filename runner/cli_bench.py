@@ -10,7 +10,7 @@ from typing import Any
 import typer
 from rich.table import Table
 
-from runner.bench import loop_trips
+from runner.bench import LOOP_NAMES, loop_trips
 from runner.ui import console
 
 # What the table shows, in order: (key, label, format). Every key is also in --json.
@@ -73,7 +73,7 @@ def render(result: dict[str, Any]) -> None:
         console.print(f"{key}: {_fmt(value, '.2f')}", highlight=False)
     for peer, why in result.get("skipped", {}).items():
         console.print(f"[yellow]skipped {peer}:[/] {why}", highlight=False)
-    steals = {k[5:-8]: v for k, v in result.items() if k.startswith("loop_") and k.endswith("_steal_s")}
+    steals = {name: result.get(f"loop_{name}_steal_s") for name in LOOP_NAMES}
     stolen = {name: v for name, v in steals.items() if isinstance(v, float) and v >= 0.05}
     if stolen:  # the hypervisor took the CPU: no scheduling inside the VM wins that back
         console.print("[yellow]the host stole CPU time during[/] " + ", ".join(
