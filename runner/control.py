@@ -90,10 +90,6 @@ def angular_velocity_in_valve(n: Sequence[float], tau: Sequence[float], beta: fl
     return np.array(_omega_in_valve(n1, n2, t0, t1, t2, _beta(beta)))
 
 
-def _cross(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
 def angular_velocity_in_base(omega_in_valve: np.ndarray, r_valve_in_base: np.ndarray) -> np.ndarray:
     """ω^R (eq. 19): Ω^∨ from {V} coordinates to the robot base {R}.
 
@@ -278,7 +274,7 @@ def haptic_step(
     if not g22 > 1e-9:
         raise ValueError(f"tool axis has z_V component {g22:.3g}: the gripper does not face the valve")
     n1, n2 = g02 / g22, g12 / g22  # eq. 1, hardware section (kin.misalignment_from_rotation)
-    w0, w1, w2 = _omega_in_valve_unrolled(n1, n2, t0, t1, 0.0, b)  # eqs. 14–18 on the eq. 30 projection
+    w0, w1, w2 = _omega_in_valve(n1, n2, t0, t1, 0.0, b)  # eqs. 14–18 on the eq. 30 projection
     omega_r = (r00 * w0 + r01 * w1 + r02 * w2, r10 * w0 + r11 * w1 + r12 * w2, r20 * w0 + r21 * w1 + r22 * w2)  # eq. 19
     qd = kin.joint_velocities_scalar(cols, omega_r, spin_rate)  # eq. 20
     nd1, nd2 = _n_dot(n1, n2, t0, t1, 0.0, b)
@@ -304,32 +300,8 @@ def _tau_scalars(tau: Sequence[float]) -> tuple[float, float, float]:
 
 
 def _omega_in_valve(n1: float, n2: float, t0: float, t1: float, t2: float, b: float) -> tuple[float, float, float]:
-    """Ω^∨ of `angular_velocity_in_valve`, unchecked, as 3 floats."""
-    s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
-    z = (n1 / s, n2 / s, 1.0 / s)
-    zd = (-b * (t1 * z[2] - t2 * z[1]), -b * (t2 * z[0] - t0 * z[2]), -b * (t0 * z[1] - t1 * z[0]))  # eq. 14
-    norm = math.hypot(z[2], z[1])
-    y = (0.0, z[2] / norm, -z[1] / norm)
-    ytd = (0.0, zd[2], -zd[1])
-    proj = y[1] * ytd[1] + y[2] * ytd[2]
-    yd = (0.0, (ytd[1] - y[1] * proj) / norm, (ytd[2] - y[2] * proj) / norm)  # eq. 15
-    x = _cross(y, z)
-    a, c = _cross(yd, z), _cross(y, zd)
-    xd = (a[0] + c[0], a[1] + c[1], a[2] + c[2])  # eq. 16
-    w0 = w1 = w2 = 0.0
-    for r, rd in ((x, xd), (y, yd), (z, zd)):  # eqs. 17–18
-        c = _cross(r, rd)
-        w0 += 0.5 * c[0]
-        w1 += 0.5 * c[1]
-        w2 += 0.5 * c[2]
-    return w0, w1, w2
-
-
-def _omega_in_valve_unrolled(n1: float, n2: float, t0: float, t1: float, t2: float,
-                             b: float) -> tuple[float, float, float]:  # fmt: skip
-    """`_omega_in_valve` with its tuples and cross products written out (the control step's form).
-
-    The same floating-point operations in the same order, so the same bits (tests/test_bench.py)."""
+    """Ω^∨ of `angular_velocity_in_valve`, unchecked, as 3 floats: eqs. 14–18 with the frame's vectors and
+    their cross products written out in scalars (it runs in every control step)."""
     s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
     za, zb, zc = n1 / s, n2 / s, 1.0 / s
     zda, zdb, zdc = -b * (t1 * zc - t2 * zb), -b * (t2 * za - t0 * zc), -b * (t0 * zb - t1 * za)  # eq. 14
@@ -343,7 +315,8 @@ def _omega_in_valve_unrolled(n1: float, n2: float, t0: float, t1: float, t2: flo
     xda = (ydb * zc - ydc * zb) + (yb * zdc - yc * zdb)
     xdb = (ydc * za - 0.0 * zc) + (yc * zda - 0.0 * zdc)
     xdc = (0.0 * zb - ydb * za) + (0.0 * zdb - yb * zda)
-    # ½ Σ r × ṙ over x, y, z (eqs. 17–18), summed in `_omega_in_valve`'s order
+    # ½ Σ r × ṙ over x, y, z in turn (eqs. 17–18); the 0.0 terms are y's zero x component, kept so the sum
+    # is the vector form's, bit for bit
     w0 = 0.0 + 0.5 * (xb * xdc - xc * xdb) + 0.5 * (yb * ydc - yc * ydb) + 0.5 * (zb * zdc - zc * zdb)
     w1 = 0.0 + 0.5 * (xc * xda - xa * xdc) + 0.5 * (yc * 0.0 - 0.0 * ydc) + 0.5 * (zc * zda - za * zdc)
     w2 = 0.0 + 0.5 * (xa * xdb - xb * xda) + 0.5 * (0.0 * ydb - yb * 0.0) + 0.5 * (za * zdb - zb * zda)

@@ -147,8 +147,11 @@ def test_the_one_call_gram_matrix_is_the_matmul() -> None:
 @settings(max_examples=200, deadline=None)
 @given(st.floats(-2.0, 2.0), st.floats(-2.0, 2.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0),
        st.floats(0.01, 2.0))  # fmt: skip
-def test_the_unrolled_omega_is_the_tuple_form_bit_for_bit(n1, n2, t0, t1, t2, b) -> None:
-    assert control._omega_in_valve_unrolled(n1, n2, t0, t1, t2, b) == control._omega_in_valve(n1, n2, t0, t1, t2, b)
+def test_the_scalar_omega_turns_the_axis_as_eq14_says(n1, n2, t0, t1, t2, b) -> None:
+    """The control step's scalar Ω (eqs. 15–18) against eq. 14 itself: Ω × z_G = ż_G = −β (τ × z_G)."""
+    z = np.array([n1, n2, 1.0]) / math.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    omega = np.array(control._omega_in_valve(n1, n2, t0, t1, t2, b))
+    np.testing.assert_allclose(np.cross(omega, z), -b * np.cross([t0, t1, t2], z), atol=1e-13)
 
 
 @settings(max_examples=100, deadline=None)
