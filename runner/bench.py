@@ -137,6 +137,28 @@ def machine() -> dict[str, Any]:
     }
 
 
+def _reference_work(n: int) -> float:
+    """A fixed workload of the kind a dry-run tick does (float arithmetic, calls, small lists and a dict),
+    using nothing of this project; its result keeps it from being optimised away."""
+    acc = 0.0
+    for i in range(n):
+        x = [math.sin(i * 1e-3 + j) for j in range(7)]
+        d = {"t_s": i * 0.01, "q": x, "s": sum(v * v for v in x)}
+        acc += math.sqrt(d["s"]) + len(d["q"])
+    return acc
+
+
+def reference_ms(reps: int = 5, n: int = 10_000) -> dict[str, float]:
+    """The time of `_reference_work`: the same code on every machine and day, so a reader can tell a
+    slower host from slower code. This VM's host varies it by 2.5× from one day to the next."""
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        _reference_work(n)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return {"median": percentile(times, 50.0), "min": min(times)}
+
+
 # One control step ---------------------------------------------------------------------------------
 
 
@@ -714,6 +736,7 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
     out: dict[str, Any] = {"quick": quick, "machine": machine(), "skipped": {}}
     steal0 = steal_s()
     t_start = time.perf_counter()
+    out["machine"]["reference_ms_start"] = reference_ms()["median"]
     with contextlib.ExitStack() as stack:
         if work_dir is None:
             work_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="valve-bench-")))
@@ -766,6 +789,7 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
                       for key, (op, value) in TARGETS.items()}  # fmt: skip
     out["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else []
     out["machine"]["steal_s"] = steal_s() - steal0  # CPU time the hypervisor took during the whole run
+    out["machine"]["reference_ms_end"] = reference_ms()["median"]  # the host may have changed meanwhile
     out["bench_wall_s"] = time.perf_counter() - t_start
     return out
 

@@ -52,6 +52,10 @@ def render(result: dict[str, Any]) -> None:
     console.print(f"[bold]valve bench[/]{' --quick' if result['quick'] else ''}: {m['cpu']}, {m['cores']} cores, "
                   f"Python {m['python']}, load {', '.join(f'{x:.2f}' for x in m.get('load_average', []))}",
                   highlight=False)  # fmt: skip
+    if "reference_ms_start" in m:  # the same pure-Python work on every machine and day: the host's speed
+        console.print(f"reference workload: {m['reference_ms_start']:.1f} ms at the start, "
+                      f"{m.get('reference_ms_end', math.nan):.1f} ms at the end "
+                      "(docs/performance.md compares runs by it)", highlight=False)  # fmt: skip
     table = Table(show_lines=False)
     for col, justify in (("figure", "left"), ("median", "right"), ("p99", "right")):
         table.add_column(col, justify=justify)

@@ -322,6 +322,9 @@ def test_valve_bench_quick_reports_every_figure(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     data = json.loads(out.read_text())
     assert bench.missing_or_not_finite(data) == []
+    for when in ("start", "end"):  # the host's speed, by the same workload, at both ends of the run
+        assert math.isfinite(data["machine"][f"reference_ms_{when}"]) and data["machine"][f"reference_ms_{when}"] > 0
+    assert "reference workload:" in result.output
     for name in bench.LOOP_NAMES[:5]:  # every wall-clock loop of the quick run says how its trial ended
         assert data[f"loop_{name}_status"] in ("finished", "aborted"), name
     for name in bench.loop_trips(data):
