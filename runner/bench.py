@@ -148,15 +148,10 @@ def _reference_work(n: int) -> float:
     return acc
 
 
-def reference_ms(reps: int = 5, n: int = 10_000) -> dict[str, float]:
-    """The time of `_reference_work`: the same code on every machine and day, so a reader can tell a
-    slower host from slower code. This VM's host varies it by 2.5× from one day to the next."""
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        _reference_work(n)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return {"median": percentile(times, 50.0), "min": min(times)}
+def reference_ms(reps: int = 5, n: int = 10_000) -> float:
+    """The median time of `_reference_work(n)` in ms: the same code on every machine and day, so a reader
+    can tell a slower host from slower code. This VM's host changed the same dry-run tick by 3.2× in a day."""
+    return percentile(_timed_calls(lambda _i: _reference_work(n), reps), 50.0) / 1e3
 
 
 # One control step ---------------------------------------------------------------------------------
@@ -736,7 +731,7 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
     out: dict[str, Any] = {"quick": quick, "machine": machine(), "skipped": {}}
     steal0 = steal_s()
     t_start = time.perf_counter()
-    out["machine"]["reference_ms_start"] = reference_ms()["median"]
+    out["machine"]["reference_ms_start"] = reference_ms()
     with contextlib.ExitStack() as stack:
         if work_dir is None:
             work_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="valve-bench-")))
@@ -789,7 +784,7 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
                       for key, (op, value) in TARGETS.items()}  # fmt: skip
     out["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else []
     out["machine"]["steal_s"] = steal_s() - steal0  # CPU time the hypervisor took during the whole run
-    out["machine"]["reference_ms_end"] = reference_ms()["median"]  # the host may have changed meanwhile
+    out["machine"]["reference_ms_end"] = reference_ms()  # the host may have changed meanwhile
     out["bench_wall_s"] = time.perf_counter() - t_start
     return out
 
