@@ -36,7 +36,7 @@ def lowpass(t_s: np.ndarray, x: np.ndarray, cutoff_hz: float, order: int = 2) ->
 
 
 def causal_lowpass(t_s: np.ndarray, x: np.ndarray, cutoff_hz: float | None, order: int = 2) -> np.ndarray:
-    """The runner's in-loop filter (runner/filters.py), offline: a causal Butterworth low-pass
+    """The runner's in-loop filter (runner/trial/filters.py), offline: a causal Butterworth low-pass
     started at steady state on the first sample. ``x`` unchanged when there is nothing to filter."""
     x = np.asarray(x, dtype=float)
     t = np.asarray(t_s, dtype=float)

@@ -677,7 +677,7 @@ def _deferred_signals() -> Iterator[None]:
 
 @dataclass(frozen=True, slots=True)
 class KortexStatus:
-    """What `valve arm status` shows."""
+    """What `valve robot check` shows."""
 
     active_state: str  # e.g. "ARMSTATE_SERVOING_READY"
     servoing_mode: str  # e.g. "SINGLE_LEVEL_SERVOING"
@@ -1101,12 +1101,12 @@ class KortexArm:
         if faults or active == common_pb2.ARMSTATE_IN_FAULT:
             raise KortexFaultError(
                 f"{why}: the Gen3 at {self.host} is in fault ({faults or 'ARMSTATE_IN_FAULT'}). Check the arm, then "
-                f"clear the faults on request (`valve arm clear-faults {self.host}`)"
+                f"clear the faults on request (`valve robot clear-faults --host {self.host}`)"
             )
         if active != common_pb2.ARMSTATE_SERVOING_READY:
             raise KortexNotReadyError(
                 f"{why}: the Gen3 at {self.host} is {_enum_name(common_pb2.ArmState, active)}, not "
-                f"ARMSTATE_SERVOING_READY (see `valve arm status {self.host}`)"
+                f"ARMSTATE_SERVOING_READY (see `valve robot check --host {self.host}`)"
             )
 
     def _options(self, timeout_ms: float) -> Any:
@@ -1216,7 +1216,7 @@ class KortexArm:
         self._latch(
             KortexFaultError(
                 f"the Gen3 at {self.host} reports a fault: {faults}. Motion stopped; check the arm, then clear the "
-                f"faults on request (`valve arm clear-faults {self.host}`)"
+                f"faults on request (`valve robot clear-faults --host {self.host}`)"
             )
         )
 

@@ -15,7 +15,7 @@ Each of them sleeps most of each period, so none can starve the others; the kern
 (sched_rt_runtime_us, 95 % by default) still leaves the rest of the machine a share if one misbehaves.
 
 The ladder ranks the threads for the CPU, not for the GIL. A thread that wakes while another holds the
-GIL waits until that one sleeps, or for the switch interval (runner.loop.wall_clock_loop makes it
+GIL waits until that one sleeps, or for the switch interval (runner.trial.loop.wall_clock_loop makes it
 0.5 ms). A normal-priority thread of the process that holds the GIL while it is descheduled (a
 library's own thread: kortex_api's transport, the in-process simulated box of `--sensor netft-sim`)
 holds up the real-time ones until it runs again. That fails safe (feedback loss and a stale sensor both

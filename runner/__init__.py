@@ -1,4 +1,5 @@
-"""valve runner: the CLI, sessions, trials, the control loop, the haptic update law and the MCAP writer."""
+"""valve runner, the top floor: the CLI (cli/), the lab session (lab/), one trial (trial/: phases, loop, law, safety),
+the trial logs (log/), the benchmarks (bench/) and the studies (studies/)."""
 
 from importlib.metadata import PackageNotFoundError, version
 

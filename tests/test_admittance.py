@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.sim.valve import gripper_torque
-from runner.control import (
+from runner.trial.control import (
     ConstantAdmittance,
     RateLimitedAdmittance,
     correction_rate,
@@ -18,7 +18,7 @@ from runner.control import (
     make_admittance,
     misalignment_rate,
 )
-from runner.filters import LowPass
+from runner.trial.filters import LowPass
 
 radii = st.floats(0.0, 5.0, allow_nan=False)
 K, R = 625.0, 0.02  # k r_G r_V = 0.25 N·m/rad, as protocols/paper-table1.toml
@@ -134,7 +134,7 @@ def test_the_adaptive_protocol_runs_through_the_trial_loop(tmp_path) -> None:
 
     from protocols import record
     from protocols.schema import load_protocol
-    from runner.session import run_sim_trial
+    from runner.lab.session import run_sim_trial
 
     root = Path(__file__).resolve().parents[1] / "protocols"
     quiet = ["sim.torque_noise_nm=0.0", "sim.force_noise_n=0.0"]

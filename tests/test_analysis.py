@@ -40,7 +40,7 @@ from analysis import (
     write_report,
 )
 from protocols import record
-from runner.cli_analysis import register
+from runner.cli.analysis import register
 
 # ------------------------------------------------------------------------------------------------
 # Fixture generator: synthetic trials in the record format

@@ -21,11 +21,13 @@ from drivers.clock import SimClock
 from drivers.sim import valve
 from drivers.sim.world import SimWrenchSensor
 from protocols.schema import load_protocol
-from runner import bench, cli_bench, control
-from runner.control import _haptic_step_reference, haptic_step
-from runner.devices import build_sim
-from runner.filters import LowPass, butter_lowpass_sos
-from runner.trial import plan_joint_targets, valve_transform
+from runner.bench import suite as bench
+from runner.cli import bench as cli_bench
+from runner.lab.devices import build_sim
+from runner.trial import control
+from runner.trial.control import _haptic_step_reference, haptic_step
+from runner.trial.filters import LowPass, butter_lowpass_sos
+from runner.trial.phases import plan_joint_targets, valve_transform
 
 ROOT = Path(__file__).resolve().parents[1]
 HARDWARE = ROOT / "protocols" / "paper-hardware.toml"

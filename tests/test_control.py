@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from drivers.sim.valve import gripper_torque
-from runner import control
+from runner.trial import control
 from tests import paper_appendix as paper
 
 ns = st.floats(-1.0, 1.0, allow_nan=False)

@@ -19,7 +19,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-import runner.session as session
+import runner.lab.session as session
 from drivers.sim import drake_contact as dc
 from drivers.sim.drake_contact import (
     DEFAULT_PARAMS_PATH,
@@ -32,7 +32,7 @@ from drivers.sim.drake_contact import (
 from drivers.sim.valve import gripper_torque
 from drivers.sim.world import ContactParams, SpringContact
 from protocols.schema import load_protocol
-from runner import cli_physics
+from runner.cli import sim as cli_physics
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLE1 = ROOT / "protocols" / "paper-table1.toml"

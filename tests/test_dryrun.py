@@ -17,10 +17,10 @@ from drivers.clock import MonotonicClock, SimClock
 from protocols import record
 from protocols.schema import load_protocol
 from runner.cli import app
-from runner.devices import build_sim
-from runner.log import TrialLog
-from runner.session import run_sim_trial, trial_meta
-from runner.trial import (
+from runner.lab.devices import build_sim
+from runner.lab.session import run_sim_trial, trial_meta
+from runner.log.writer import TrialLog
+from runner.trial.phases import (
     ABORTED,
     FAILED,
     FINISHED,

@@ -28,8 +28,8 @@ import pytest
 from mcap.reader import make_reader
 
 from protocols import record
-from runner.interrupt import ForcedStop, Interrupts, PromptInterrupted
-from runner.journal import Journal
+from runner.lab.interrupt import ForcedStop, Interrupts, PromptInterrupted
+from runner.lab.journal import Journal
 
 ROOT = Path(__file__).resolve().parents[1]
 HARDWARE = ROOT / "protocols" / "paper-hardware.toml"
@@ -180,10 +180,10 @@ STUCK = textwrap.dedent(
     import json, sys, time
     from pathlib import Path
     from protocols.schema import load_protocol
-    from runner.devices import RigSpec, SimRig
-    from runner.interrupt import Interrupts
-    from runner.operator import AutoOperator
-    from runner.session import SessionRunner, create_session
+    from runner.lab.devices import RigSpec, SimRig
+    from runner.lab.interrupt import Interrupts
+    from runner.lab.operator import AutoOperator
+    from runner.lab.session import SessionRunner, create_session
 
     out = Path(sys.argv[1])
     protocol = load_protocol(sys.argv[2], ["controller.duration_s=1"])

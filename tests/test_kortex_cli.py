@@ -1,5 +1,5 @@
-"""`valve arm status|home|clear-faults` and `valve robot check|home|clear-faults` against the kortex_api
-test double (no network)."""
+"""`valve robot check|home|clear-faults` (and the old `valve arm …` aliases) against the kortex_api test double
+(no network)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from runner import cli_kortex
+from runner.cli import robot as cli_kortex
 
 FAKES = Path(__file__).parent / "fakes"
 USER, PASSWORD = "lab-operator-7", "pw-Zq81-not-admin"
@@ -39,7 +39,7 @@ def valve():
 
     @app.callback()
     def _root() -> None:
-        """The valve command, as runner/cli.py builds it."""
+        """The valve command, as runner/cli/__init__.py builds it."""
 
     cli_kortex.register(app)
     runner = CliRunner()
@@ -47,7 +47,7 @@ def valve():
 
 
 def test_status_shows_state_and_joints(gen3, valve):
-    done = valve("arm", "status", "127.0.0.1")
+    done = valve("robot", "check", "--host", "127.0.0.1")
     assert done.exit_code == 0, done.output
     assert "ready" in done.output and "ARMSTATE_SERVOING_READY" in done.output and "+10.00" in done.output
     assert PASSWORD not in done.output and USER not in done.output
@@ -58,17 +58,17 @@ def test_status_shows_state_and_joints(gen3, valve):
 
 def test_status_of_a_faulted_arm_exits_1_and_shows_the_banks(gen3, valve):
     gen3.inject_fault(joint=2, bank_a=0x10)
-    done = valve("arm", "status", "127.0.0.1", "--json")
+    done = valve("robot", "check", "--host", "127.0.0.1", "--json")
     assert done.exit_code == 1
     st = json.loads(done.output)
     assert st["in_fault"] and st["actuator_fault_banks"][2] == [0x10, 0] and "joint 3" in st["faults"]
 
 
 def test_home_asks_first_and_moves_only_on_yes(gen3, valve):
-    refused = valve("arm", "home", "127.0.0.1", input="n\n")
+    refused = valve("robot", "home", "--host", "127.0.0.1", input="n\n")
     assert refused.exit_code != 0
     assert "ExecuteActionFromReference" not in gen3.names()
-    done = valve("arm", "home", "127.0.0.1", "--yes", "--timeout", "3")
+    done = valve("robot", "home", "--host", "127.0.0.1", "--yes", "--timeout", "3")
     assert done.exit_code == 0, done.output
     assert "at Home" in done.output
     assert gen3.reported_positions_deg() == pytest.approx([0.0, 15.0, 180.0, 230.0, 0.0, 55.0, 90.0])
@@ -77,16 +77,16 @@ def test_home_asks_first_and_moves_only_on_yes(gen3, valve):
 
 def test_home_refuses_a_faulted_arm(gen3, valve):
     gen3.inject_fault()
-    done = valve("arm", "home", "127.0.0.1", "--yes")
+    done = valve("robot", "home", "--host", "127.0.0.1", "--yes")
     assert done.exit_code == 1 and "clear-faults" in done.output
     assert "ExecuteActionFromReference" not in gen3.names()
 
 
 def test_clear_faults_only_on_request(gen3, valve):
     gen3.inject_fault(joint=0)
-    refused = valve("arm", "clear-faults", "127.0.0.1", input="n\n")
+    refused = valve("robot", "clear-faults", "--host", "127.0.0.1", input="n\n")
     assert refused.exit_code != 0 and "ClearFaults" not in gen3.names()
-    done = valve("arm", "clear-faults", "127.0.0.1", "--yes")
+    done = valve("robot", "clear-faults", "--host", "127.0.0.1", "--yes")
     assert done.exit_code == 0, done.output
     assert gen3.names().count("ClearFaults") == 1 and "faults cleared" in done.output
 
@@ -95,7 +95,7 @@ def test_missing_credentials_are_explained(gen3, valve, monkeypatch, tmp_path):
     monkeypatch.delenv("VALVE_KORTEX_USER")
     monkeypatch.delenv("VALVE_KORTEX_PASSWORD")
     monkeypatch.setenv("VALVE_KORTEX_CONFIG", str(tmp_path / "none.toml"))
-    done = valve("arm", "status", "127.0.0.1")
+    done = valve("robot", "check", "--host", "127.0.0.1")
     assert done.exit_code == 1
     assert "VALVE_KORTEX_USER" in done.output and "[kortex]" in done.output
     assert gen3.names() == []
@@ -116,13 +116,17 @@ def gen3_at_home(gen3):
 HOME_DEG = (0.0, 15.0, 180.0, 230.0, 0.0, 55.0, 90.0)
 
 
-def test_robot_app_has_the_three_commands_and_arm_still_works(gen3, valve):
+def test_robot_app_has_the_three_commands_and_the_old_arm_spelling_says_where_it_went(gen3, valve):
     help_text = valve("robot", "--help").output
     for name in ("check", "home", "clear-faults"):
         assert name in help_text
     assert "--host" in valve("robot", "check", "--help").output
-    assert valve("arm", "status", "127.0.0.1").exit_code == 0
     assert valve("robot", "check", "127.0.0.1").exit_code != 0  # the robot commands take --host, not an argument
+    assert "arm" not in valve("--help").output.split("Commands")[-1]  # hidden
+    old = valve("arm", "status", "127.0.0.1", "--json")  # the alias still works, and says where it went (on stderr)
+    assert old.exit_code == 0, old.output
+    assert json.loads(old.stdout)["ready"] is True
+    assert "`valve robot check --host HOST`" in old.stderr
 
 
 def test_robot_check_reads_only_and_shows_state_tool_and_joints(gen3_at_home, valve):

@@ -20,7 +20,7 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import NonSeekingReader, make_reader
 
 from protocols import record
-from runner.log import ProcessTrialLog, TrialLog, open_trial_log
+from runner.log.writer import ProcessTrialLog, TrialLog, open_trial_log
 
 PROTOCOL_JSON = '{"name":"test","seed":0}'
 PROTOCOL_SHA = hashlib.sha256(PROTOCOL_JSON.encode()).hexdigest()
@@ -323,7 +323,7 @@ def test_a_failing_abort_does_not_mask_the_original_error(
     def full_disk(fd: int) -> None:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr("runner.log.os.fsync", full_disk)
+    monkeypatch.setattr("runner.log.writer.os.fsync", full_disk)
     with pytest.raises(RuntimeError, match="boom"), _open(tmp_path / "t.mcap") as log:
         written = _write_ticks(log, range(2))
         raise RuntimeError("boom")

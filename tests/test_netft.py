@@ -33,7 +33,7 @@ from drivers.netft import (
     torque_unit_to_newton_meter,
 )
 from drivers.sim.netft_server import SimFaults, SimNetFTServer
-from runner.cli_netft import register
+from runner.cli.netft import register
 
 LOOPBACK = "127.0.0.1"
 RATE = 2000.0
@@ -409,7 +409,7 @@ def test_sim_honours_sample_count_and_one_client_at_a_time() -> None:
                 a.recv(64)
 
 
-def test_cli_registers_sim_netft() -> None:
+def test_cli_registers_netft_sim() -> None:
     app = typer.Typer()
 
     @app.callback()
@@ -418,11 +418,11 @@ def test_cli_registers_sim_netft() -> None:
 
     register(app)
     runner = CliRunner()
-    help_text = runner.invoke(app, ["sim-netft", "--help"]).output
+    help_text = runner.invoke(app, ["netft", "sim", "--help"]).output
     for option in ("--port", "--http-port", "--rate-hz", "--host"):
         assert option in help_text
     result = runner.invoke(
-        app, ["sim-netft", "--port", "0", "--http-port", "0", "--calinfo-port", "-1", "--duration", "0.1"]
+        app, ["netft", "sim", "--port", "0", "--http-port", "0", "--calinfo-port", "-1", "--duration", "0.1"]
     )
     assert result.exit_code == 0, result.output
     assert json.loads(result.output.splitlines()[-1])["starts"] == 0

@@ -18,8 +18,8 @@ from typer.testing import CliRunner
 
 from drivers.netft import CMD_SET_SOFTWARE_BIAS, CMD_STOP, NetFTReader
 from drivers.sim.netft_server import SimFaults, SimNetFTServer
-from runner import cli_netft
-from runner.bench_netft import bench_netft
+from runner.bench.netft import bench_netft
+from runner.cli import netft as cli_netft
 from tests.test_netft import LOOPBACK, RATE, constant, wait_for  # the same box and helpers
 
 
@@ -29,7 +29,7 @@ def valve() -> Callable[..., Any]:
 
     @app.callback()
     def _root() -> None:
-        """The valve command, as runner/cli.py builds it."""
+        """The valve command, as runner/cli/__init__.py builds it."""
 
     cli_netft.register(app)
     runner = CliRunner()
@@ -67,16 +67,23 @@ def pause_then(action: Callable[[int], None]) -> Callable[[float], None]:
 
 
 # The sub-app ---------------------------------------------------------------------------------------
-def test_netft_sub_app_has_stream_and_bias_and_keeps_the_old_commands(valve) -> None:
+def test_netft_group_has_sim_read_stream_and_bias_and_the_old_spellings_say_where_they_went(valve) -> None:
     help_text = valve("netft", "--help").output
-    assert "stream" in help_text and "bias" in help_text
+    for name in ("sim", "read", "stream", "bias"):
+        assert name in help_text
     for command in (["netft", "stream"], ["netft", "bias"]):
         text = valve(*command, "--help").output
         for option in ("--host", "--port", "--http-port", "--calinfo-port", "--calibration", "--cpf", "--cpt"):
             assert option in text, (command, option)
     assert "--duration" in valve("netft", "stream", "--help").output
-    assert "--seconds" in valve("netft-read", "--help").output
-    assert "--rate-hz" in valve("sim-netft", "--help").output
+    assert "--seconds" in valve("netft", "read", "--help").output
+    assert "--rate-hz" in valve("netft", "sim", "--help").output
+    top = valve("--help").output
+    assert "sim-netft" not in top and "netft-read" not in top  # hidden aliases
+    old = valve("sim-netft", "--port", "0", "--http-port", "0", "--calinfo-port", "-1", "--duration", "0.05")
+    assert old.exit_code == 0, old.output
+    assert "`valve netft sim`" in old.stderr and "`valve netft sim`" not in old.stdout
+    assert "`valve netft read`" in valve("netft-read", "--host", "127.0.0.1", "--port", "1", "--seconds", "0").stderr
     assert valve("netft", "stream").exit_code == 2  # --host is required: no address is ever assumed
 
 

@@ -21,9 +21,9 @@ from drivers.netft import NetFTReader
 from drivers.sim.netft_server import SimNetFTServer
 from protocols import record
 from protocols.schema import load_protocol
-from runner.devices import HardwareRig, RigSpec, SimRig
-from runner.loop import GIL_SWITCH_INTERVAL_S, wall_clock_loop
-from runner.session import TrialJob, execute_trial, trial_meta
+from runner.lab.devices import HardwareRig, RigSpec, SimRig
+from runner.lab.session import TrialJob, execute_trial, trial_meta
+from runner.trial.loop import GIL_SWITCH_INTERVAL_S, wall_clock_loop
 
 LOOPBACK = "127.0.0.1"
 ROOT = Path(__file__).resolve().parents[1]

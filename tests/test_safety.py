@@ -17,11 +17,11 @@ from drivers.base import JointState, SensorHealth
 from drivers.clock import SimClock
 from protocols import record
 from protocols.schema import load_protocol
-from runner.devices import build_sim
-from runner.log import TrialLog
-from runner.safety import SafetyLimits, SafetyMonitor
-from runner.session import trial_meta
-from runner.trial import ABORTED, FINISHED, TrialSetup, run_trial, sensor_mount, valve_transform
+from runner.lab.devices import build_sim
+from runner.lab.session import trial_meta
+from runner.log.writer import TrialLog
+from runner.trial.phases import ABORTED, FINISHED, TrialSetup, run_trial, sensor_mount, valve_transform
+from runner.trial.safety import SafetyLimits, SafetyMonitor
 
 ROOT = Path(__file__).resolve().parents[1]
 HARDWARE = ROOT / "protocols" / "paper-hardware.toml"

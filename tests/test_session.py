@@ -30,12 +30,12 @@ from protocols import record
 from protocols.schema import load_protocol
 from runner import __version__
 from runner.cli import app
-from runner.devices import NetFTSimRig, RigSpec, build_sim
-from runner.journal import Journal
-from runner.log import TrialLog
-from runner.operator import AutoOperator
-from runner.session import SessionRunner, create_session, git_revision, trial_meta
-from runner.trial import FINISHED, TrialSetup, plan_joint_targets, run_trial, sensor_mount, valve_transform
+from runner.lab.devices import NetFTSimRig, RigSpec, build_sim
+from runner.lab.journal import Journal
+from runner.lab.operator import AutoOperator
+from runner.lab.session import SessionRunner, create_session, git_revision, trial_meta
+from runner.log.writer import TrialLog
+from runner.trial.phases import FINISHED, TrialSetup, plan_joint_targets, run_trial, sensor_mount, valve_transform
 
 ROOT = Path(__file__).resolve().parents[1]
 HARDWARE = ROOT / "protocols" / "paper-hardware.toml"

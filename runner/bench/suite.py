@@ -5,18 +5,18 @@ Every figure is a median and a p99 over repetitions (for a throughput, higher be
 dict (the `--json` keys); nothing here prints.
 
 Figures and targets (`TARGETS`):
-- control_step_us: one `runner.control.haptic_step` (law + kinematics + the eq. 20 solve), per call, in
-  the conditions of the trial's loop on the wall clock (`runner.loop.wall_clock_loop`);
-- loop_100hz / loop_1khz: the trial itself (`runner.trial.run_trial`) on the wall clock with the
+- control_step_us: one `runner.trial.control.haptic_step` (law + kinematics + the eq. 20 solve), per call, in
+  the conditions of the trial's loop on the wall clock (`runner.trial.loop.wall_clock_loop`);
+- loop_100hz / loop_1khz: the trial itself (`runner.trial.phases.run_trial`) on the wall clock with the
   simulated arm, every message logged, and the reader taking a simulated Net F/T box that streams
   7000 Hz over loopback from another process (as the real box is another device): |period error|
   as a fraction of the period, overruns. As `valve run` runs it: the loop thread and the reader's
   receiver under SCHED_FIFO when permitted (drivers/rt.py). Beside it, the 1 kHz loop with another
   process busy on a core (_loaded), and both under the default scheduler (_default_sched);
-- netft_7khz_lost: records lost by the reader at 7 kHz (runner.bench_netft, when it is there);
+- netft_7khz_lost: records lost by the reader at 7 kHz (runner.bench.netft, when it is there);
 - dryrun_speed_factor: simulated seconds per wall second of `valve run protocols/paper-hardware.toml
   --sim` in a child process (the 18-trial grid, two trial processes, every log written);
-- mcap_write_msgs_per_s: the dry run's own messages, written again by `runner.log.TrialLog`;
+- mcap_write_msgs_per_s: the dry run's own messages, written again by `runner.log.writer.TrialLog`;
 - analysis_msgs_per_s: `analysis.load.load_logs` over the dry run's logs, messages per second.
 Peers, each skipped (and said so) when its package is not installed: Pinocchio (`pin`) for the
 kinematics, protobuf for the log encoding, the `NetFT` package for the reader. Traffic goes only to
@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 LOOPBACK = "127.0.0.1"
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PROTOCOL = ROOT / "protocols" / "paper-hardware.toml"
 NETFT_RATE_HZ = 7000.0
 
@@ -160,7 +160,7 @@ def reference_ms(reps: int = 5, n: int = 10_000) -> float:
 def _grasp_case(rate_hz: int | None = None, duration_s: float | None = None, extra: tuple[str, ...] = ()):
     from drivers import kinematics as kin
     from protocols.schema import load_protocol
-    from runner.trial import plan_joint_targets, valve_transform
+    from runner.trial.phases import plan_joint_targets, valve_transform
 
     overrides = list(extra)
     if rate_hz is not None:
@@ -190,7 +190,7 @@ def bench_control_step(n: int) -> dict[str, float]:
     """haptic_step on the states of a correction (joints and torques near the grasp), one call at a time."""
     import numpy as np
 
-    from runner.control import _haptic_step_reference, haptic_step
+    from runner.trial.control import _haptic_step_reference, haptic_step
 
     protocol, _, _, q_grasp, t_valve = _grasp_case()
     ctrl, tool = protocol.controller, protocol.arm.tool_offset_m
@@ -369,7 +369,7 @@ def bench_mcap_write(messages: list[tuple[str, int, dict[str, Any]]], reps: int,
     from mcap.writer import CompressionType, Writer
 
     from protocols import record
-    from runner.log import ProcessTrialLog, TrialLog
+    from runner.log.writer import ProcessTrialLog, TrialLog
 
     flush_every = 500  # ≈ 1 s of the dry run's correction at 100 Hz (5 messages a tick)
     n = len(messages)
@@ -589,11 +589,11 @@ def bench_loop(
     from drivers.clock import MonotonicClock
     from drivers.netft import NetFTReader
     from drivers.rt import PRIORITY_SENSOR
-    from runner.devices import build_sim
-    from runner.log import open_trial_log
-    from runner.loop import wall_clock_loop
-    from runner.session import trial_meta
-    from runner.trial import TrialSetup, run_trial, sensor_mount
+    from runner.lab.devices import build_sim
+    from runner.lab.session import trial_meta
+    from runner.log.writer import open_trial_log
+    from runner.trial.loop import wall_clock_loop
+    from runner.trial.phases import TrialSetup, run_trial, sensor_mount
 
     # Measured, not enforced: a streak of overruns (a busy machine) must not end the trial early.
     protocol, trial, q_pre, _, t_valve = _grasp_case(
@@ -644,11 +644,11 @@ def bench_loop(
 
 
 def bench_netft_lost(quick: bool, duration_s: float) -> tuple[dict[str, float], dict[str, str]]:
-    """runner.bench_netft (the Net F/T benchmark, when it is there): 7 kHz with a 1 kHz loop using the reader."""
+    """runner.bench.netft (the Net F/T benchmark, when it is there): 7 kHz with a 1 kHz loop using the reader."""
     try:
-        from runner.bench_netft import bench_netft
+        from runner.bench.netft import bench_netft
     except ImportError as exc:
-        return {"netft_7khz_lost": math.nan}, {"bench_netft": f"runner.bench_netft is not there ({exc})"}
+        return {"netft_7khz_lost": math.nan}, {"bench_netft": f"runner.bench.netft is not there ({exc})"}
     r = bench_netft(duration_s, NETFT_RATE_HZ, "realtime", 1000, quick=quick)
     return {
         "netft_7khz_lost": r["lost"],
@@ -737,7 +737,7 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
             work_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="valve-bench-")))
         work = work_dir
         say("control step")
-        from runner.loop import wall_clock_loop
+        from runner.trial.loop import wall_clock_loop
 
         with wall_clock_loop(rt_priority=True):  # as the trial's loop runs it: heap frozen, SCHED_FIFO if permitted
             out.update(bench_control_step(5_000 if quick else 50_000))
@@ -772,7 +772,7 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
             if not quick:
                 say("1 kHz loop with the log written in the loop's thread (for comparison)")
                 out.update(bench_loop(1000, loop_s, work, writer="inline", name="1khz_inline_writer", box=box))
-        say("Net F/T at 7 kHz (runner.bench_netft)")
+        say("Net F/T at 7 kHz (runner.bench.netft)")
         figures, skipped = bench_netft_lost(quick, 3.0 if quick else 30.0)
         out.update(figures)
         out["skipped"].update(skipped)

@@ -1,6 +1,7 @@
-"""Kinova Gen3 lab commands: `valve robot check|home|clear-faults --host H`, `valve arm status|home|clear-faults HOST`.
+"""Kinova Gen3 lab commands: `valve robot check|home|clear-faults --host H`.
 
-runner/cli.py wires both sub-apps in with `cli_kortex.register(app)`. Output goes through runner/ui.py's console.
+runner/cli/__init__.py wires them in with `robot.register(app)`, with the old `valve arm status|home|clear-faults
+HOST` spellings as hidden aliases. Output goes through runner/cli/ui.py's console.
 Credentials come from VALVE_KORTEX_USER / VALVE_KORTEX_PASSWORD or the config file (docs/kortex.md), never from
 the command line, so they do not end up in shell history or in `ps`.
 
@@ -24,7 +25,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from runner.ui import console
+from runner.cli.ui import console, moved
 
 if TYPE_CHECKING:
     from drivers.kortex import KortexArm, KortexStatus
@@ -100,7 +101,7 @@ def _status_json(host: str, st: KortexStatus) -> str:
     return json.dumps(_status_dict(host, st))
 
 
-# ---- `valve arm ...` (HOST as an argument) ----------------------------------------------------------------
+# ---- the old `valve arm ...` (HOST as an argument), hidden aliases for one release --------------------
 
 
 def status(
@@ -137,7 +138,7 @@ def _home(host: str, yes: bool, timeout_s: float, clear_command: str) -> None:
 
 def home(host: str = _HOST, yes: bool = _YES, timeout_s: float = _TIMEOUT) -> None:
     """Move the arm to its stored Home pose (the firmware plans the move) and wait for it to end."""
-    _home(host, yes, timeout_s, f"valve arm clear-faults {host}")
+    _home(host, yes, timeout_s, f"valve robot clear-faults --host {host}")
 
 
 def _clear_faults(host: str, yes: bool) -> None:
@@ -356,16 +357,14 @@ def robot_clear_faults(host: str = _HOST_OPT, yes: bool = _YES) -> None:
 
 
 def register(app: typer.Typer) -> None:
-    """Add the `robot` (check, home, clear-faults; --host) and `arm` (status, home, clear-faults; HOST) sub-apps."""
-    robot_app = typer.Typer(name="robot", help="Kinova Gen3 lab commands: check, home, clear-faults.",
-                            no_args_is_help=True)  # fmt: skip
+    """Add the `robot` group (check, home, clear-faults; --host) and the old `arm` group (HOST) as a hidden alias."""
+    robot_app = typer.Typer(name="robot", help="Kinova Gen3: check, home, clear-faults.", no_args_is_help=True)
     robot_app.command(name="check")(robot_check)
     robot_app.command(name="home")(robot_home)
     robot_app.command(name="clear-faults")(robot_clear_faults)
     app.add_typer(robot_app, name="robot")
-    arm_app = typer.Typer(name="arm", help="Kinova Gen3 lab commands: status, home, clear-faults.",
-                          no_args_is_help=True)  # fmt: skip
-    arm_app.command(name="status")(status)
-    arm_app.command(name="home")(home)
-    arm_app.command(name="clear-faults")(clear_faults)
-    app.add_typer(arm_app, name="arm")
+    arm_app = typer.Typer(name="arm", help="Old spelling of `valve robot`.", no_args_is_help=True)
+    arm_app.command(name="status")(moved("arm status HOST", "robot check --host HOST", status))
+    arm_app.command(name="home")(moved("arm home HOST", "robot home --host HOST", home))
+    arm_app.command(name="clear-faults")(moved("arm clear-faults HOST", "robot clear-faults --host HOST", clear_faults))
+    app.add_typer(arm_app, name="arm", hidden=True)

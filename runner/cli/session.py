@@ -15,7 +15,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from protocols.schema import ProtocolError
-from runner.cli_run import (
+from runner.cli.run import (
     EXIT_INCOMPLETE,
     _default_jobs,
     checked_plan,
@@ -26,10 +26,10 @@ from runner.cli_run import (
     fail,
     plan_prompt,
 )
-from runner.interrupt import Interrupts
-from runner.journal import FINISHED, PLANNED
-from runner.recover import RecoverError, recover
-from runner.session import (
+from runner.cli.ui import console
+from runner.lab.interrupt import Interrupts
+from runner.lab.journal import FINISHED, PLANNED
+from runner.lab.session import (
     Session,
     SessionError,
     holder,
@@ -40,7 +40,7 @@ from runner.session import (
     resume_spec,
     session_protocol,
 )
-from runner.ui import console
+from runner.log.recover import RecoverError, recover
 
 _DIR = typer.Argument(..., metavar="DIR", help="A session directory (made by `valve run`).")
 _STATE_STYLE = {"finished": "green", "planned": "dim", "started": "yellow", "aborted": "red", "failed": "red"}

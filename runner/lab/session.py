@@ -13,7 +13,7 @@ Layout of DIR (docs/runner.md has the formats):
                    deleted
 
 `SessionRunner` runs trials one at a time in this process (any rig, prompts on the terminal, signals
-handled by runner.interrupt), or, for an unattended dry run on the simulated clock, `jobs` at a time in
+handled by runner.lab.interrupt), or, for an unattended dry run on the simulated clock, `jobs` at a time in
 worker processes that ignore SIGINT/SIGTERM and poll a shared stop event.
 """
 
@@ -41,9 +41,9 @@ from drivers.clock import MonotonicClock, SimClock
 from protocols import record
 from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
 from runner import __version__
-from runner.devices import Rig, RigNotReady, RigSpec, SimRig, TrialDevices, build_sim
-from runner.interrupt import NoInterrupts, ignore_in_worker
-from runner.journal import (
+from runner.lab.devices import Rig, RigNotReady, RigSpec, SimRig, TrialDevices, build_sim
+from runner.lab.interrupt import NoInterrupts, ignore_in_worker
+from runner.lab.journal import (
     FAILED,
     FINISHED,
     MOVED_ASIDE,
@@ -56,10 +56,10 @@ from runner.journal import (
     trial_states,
     utc_now,
 )
-from runner.log import open_trial_log
-from runner.loop import wall_clock_loop
-from runner.operator import GRASP, SAFETY_PAUSE, VALVE_POSITION, Answer, AutoOperator, Operator
-from runner.trial import TrialResult, TrialSetup, run_trial, sensor_mount, valve_transform
+from runner.lab.operator import GRASP, SAFETY_PAUSE, VALVE_POSITION, Answer, AutoOperator, Operator
+from runner.log.writer import open_trial_log
+from runner.trial.loop import wall_clock_loop
+from runner.trial.phases import TrialResult, TrialSetup, run_trial, sensor_mount, valve_transform
 
 SESSION_FILE = "session.json"
 PROTOCOL_FILE = "protocol.json"
@@ -80,7 +80,7 @@ class SessionError(RuntimeError):
 @functools.cache
 def git_revision() -> str:
     """HEAD of the source tree this code runs from, "+dirty" with local changes; "" outside a checkout."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     if not (root / ".git").exists():
         return ""
     try:

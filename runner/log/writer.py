@@ -594,11 +594,11 @@ class ProcessTrialLog(_TrialLogBase):
         self._pending = bytearray()
         self.bytes_sent = 0
         self.send_s = 0.0  # time spent in the pipe writes (a full pipe blocks: the writer is behind)
-        root = str(Path(__file__).resolve().parents[1])
+        root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", "from runner.log import _writer_main; _writer_main()"],
+            [sys.executable, "-c", "from runner.log.writer import _writer_main; _writer_main()"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, cwd=root, start_new_session=True,
         )  # fmt: skip
         assert self._proc.stdin is not None and self._proc.stdout is not None

@@ -10,7 +10,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from protocols.schema import ProtocolError, load_protocol
-from runner.ui import console, error
+from runner.cli.ui import console, error
 
 admittance_app = typer.Typer(help="Admittance policies: compare the paper's constant β with the adaptive one.")
 
@@ -31,7 +31,7 @@ def compare_cmd(
     jobs: int = typer.Option(0, "--jobs", min=0, help="Worker processes (0 = one per core, at most 2)."),
 ) -> None:
     """Dry-run both protocols at several sensor-noise levels; write a table and a figure."""
-    from runner import admittance_study as study
+    from runner.studies import admittance as study
 
     if pair not in PAIRS and (constant is None or adaptive is None):
         error(f"--pair must be one of {', '.join(PAIRS)}, got {pair!r}")

@@ -21,7 +21,7 @@ from analysis.load import load_log
 from analysis.metrics import correction_phase
 from protocols import record
 from protocols.schema import Protocol, load_protocol
-from runner.session import run_sim_trial
+from runner.lab.session import run_sim_trial
 
 DEFAULT_LEVEL = 0.0025  # ‖n‖ the issue asks both policies to reach
 DEFAULT_NOISE_FACTORS = (0.0, 0.5, 1.0, 2.0, 4.0)  # × the protocol's sim.torque_noise_nm

@@ -33,7 +33,7 @@ from drivers.sim.drake_contact import PHYSICS_KINDS, make_contact_model
 from drivers.sim.world import ContactParams, SensorNoise, SimWrenchSensor, ValveWorld
 from protocols.schema import Protocol as ExperimentProtocol
 from protocols.schema import Trial
-from runner.trial import sensor_mount, valve_transform
+from runner.trial.phases import sensor_mount, valve_transform
 
 DRIVERS = ("sim", "hardware")
 SENSORS = ("sim", "netft-sim", "netft")
@@ -419,8 +419,8 @@ class HardwareRig:
         err = self.arm.error
         if err is not None:
             raise RigNotReady(
-                f"the arm is not ready: {err}. Check it, clear it (`valve arm clear-faults {self.spec.robot_host}`), "
-                "then `valve resume` the session"
+                f"the arm is not ready: {err}. Check it, clear it "
+                f"(`valve robot clear-faults --host {self.spec.robot_host}`), then `valve resume` the session"
             )
 
 

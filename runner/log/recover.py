@@ -21,7 +21,7 @@ from mcap.writer import CompressionType, Writer
 
 from protocols import record
 from runner import __version__
-from runner.journal import utc_now
+from runner.lab.journal import utc_now
 
 
 class RecoverError(RuntimeError):

@@ -15,8 +15,8 @@ from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Protocol
 
-from runner.interrupt import NoInterrupts, PromptInterrupted
-from runner.journal import ANSWER, PROMPT, Journal
+from runner.lab.interrupt import NoInterrupts, PromptInterrupted
+from runner.lab.journal import ANSWER, PROMPT, Journal
 
 # Prompt kinds.
 PLAN, VALVE_POSITION, GRASP, SAFETY_PAUSE = "plan", "valve_position", "grasp", "safety_pause"
@@ -33,7 +33,7 @@ class Operator(Protocol):
 
 
 class _Stop(Protocol):
-    def immediate(self) -> AbstractContextManager[None]: ...  # runner.interrupt.Interrupts
+    def immediate(self) -> AbstractContextManager[None]: ...  # runner.lab.interrupt.Interrupts
 
     def reason(self) -> str: ...
 

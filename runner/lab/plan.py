@@ -22,7 +22,7 @@ import numpy as np
 
 from drivers import kinematics as kin
 from protocols.schema import Protocol, Trial
-from runner.trial import (
+from runner.trial.phases import (
     GRIPPER_SETTLE_S,
     MOVE_GAIN_PER_S,
     MOVE_TOLERANCE_RAD,

@@ -1,7 +1,7 @@
-"""Net F/T commands: `valve sim-netft` (a simulated box on this machine), `valve netft-read` (check a box),
-and the lab sub-app `valve netft stream|bias --host H`.
+"""Net F/T commands, `valve netft sim|read|stream|bias`: a simulated box on this machine, a quick read of a box
+(JSON), the sensor live, and a software bias.
 
-runner/cli.py wires these in with `cli_netft.register(app)`. Output goes through runner/ui.py's console.
+runner/cli/__init__.py wires these in with `netft.register(app)`. Output goes through runner/cli/ui.py's console.
 Every command that opens a reader closes it on every exit path (Ctrl-C and SIGTERM included), which sends
 stop (0x0000) to the box.
 """
@@ -26,7 +26,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from drivers.netft import NetFTError
-from runner.ui import console, error
+from runner.cli.ui import console, error, moved
 
 if TYPE_CHECKING:
     from drivers.base import WrenchSample
@@ -449,15 +449,17 @@ def bias(
     )
 
 
-netft_app = typer.Typer(
-    name="netft", help="ATI Net F/T lab commands: stream (watch it live), bias.", no_args_is_help=True
-)
-netft_app.command(name="stream")(stream)
-netft_app.command(name="bias")(bias)
-
-
 def register(app: typer.Typer) -> None:
-    """Add `sim-netft`, `netft-read` and the `netft` sub-app (stream, bias) to the `valve` app."""
-    app.command("sim-netft")(sim_netft)
-    app.command("netft-read")(netft_read)
+    """Add the `netft` group (sim, read, stream, bias) and the old top-level spellings as hidden aliases."""
+    netft_app = typer.Typer(
+        name="netft",
+        help="ATI Net F/T: sim (a simulated box), read, stream (watch it live), bias.",
+        no_args_is_help=True,
+    )
+    netft_app.command(name="sim")(sim_netft)
+    netft_app.command(name="read")(netft_read)
+    netft_app.command(name="stream")(stream)
+    netft_app.command(name="bias")(bias)
     app.add_typer(netft_app, name="netft")
+    app.command("sim-netft", hidden=True)(moved("sim-netft", "netft sim", sim_netft))
+    app.command("netft-read", hidden=True)(moved("netft-read", "netft read", netft_read))

@@ -1,6 +1,6 @@
 """`valve sim compare-physics`: the spring model (eqs. 1–13) against the Drake contact backend.
 
-runner/cli.py wires this in with `cli_physics.register(app)`, which adds the `sim` sub-app. The sweep is
+runner/cli/__init__.py wires this in with `sim.register(app)`, which adds the `sim` sub-app. The sweep is
 drivers.sim.drake_contact.compare_loci; this module renders it: a table on the terminal, and under --out
 compare-physics.csv / .md (one row per tilt), loci.csv (every sample) and loci.png (both torque loci, and
 their difference against θ).
@@ -17,9 +17,9 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from runner.ui import console, error
+from runner.cli.ui import console, error
 
-_DEFAULT_PROTOCOL = Path(__file__).resolve().parents[1] / "protocols" / "paper-table1.toml"
+_DEFAULT_PROTOCOL = Path(__file__).resolve().parents[2] / "protocols" / "paper-table1.toml"
 # k·r_G·r_V is in N·m/rad, |τz| in N·m.
 _HEADER = ["tilt (°)", "n1", "n2", "correlation", "rel. RMS", "fitted krr", "spring krr", "fit/spring",
            "max |τz|", "ms/solve"]  # fmt: skip

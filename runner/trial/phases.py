@@ -31,12 +31,12 @@ from drivers.sim.valve import _spin_angle_scalars
 from drivers.wrench import SensorMountFrame, sensor_to_valve
 from protocols import record
 from protocols.schema import Protocol, Trial
-from runner.control import haptic_step, make_admittance
-from runner.filters import LowPass
-from runner.log import ProcessTrialLog, TrialLog
-from runner.loop import FixedRateLoop, Tick
-from runner.operator import Answer
-from runner.safety import SafetyLimits, SafetyMonitor
+from runner.lab.operator import Answer
+from runner.log.writer import ProcessTrialLog, TrialLog
+from runner.trial.control import haptic_step, make_admittance
+from runner.trial.filters import LowPass
+from runner.trial.loop import FixedRateLoop, Tick
+from runner.trial.safety import SafetyLimits, SafetyMonitor
 
 STOP_FILTER_CUTOFF_HZ = 2.0  # low-pass on τ_xy for the stop criterion (the torque loops are ~2ω^G/2π)
 GRIPPER_SETTLE_S = 0.5  # time the grasp and the release are given before the next phase
@@ -102,7 +102,7 @@ def sensor_mount(protocol: Protocol) -> SensorMountFrame:
 
 def grasp_pose(protocol: Protocol, trial: Trial, t_valve_in_base: np.ndarray, *, standoff_m: float = 0.0):
     """The tool pose in the base with the trial's initial misalignment, `standoff_m` back along z_G."""
-    from runner.control import gripper_frame
+    from runner.trial.control import gripper_frame
 
     yaw = math.radians(protocol.arm.gripper_yaw_deg)
     c, s = math.cos(yaw), math.sin(yaw)

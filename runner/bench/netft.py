@@ -7,12 +7,12 @@ real box does not; `box_in_process=True` runs it in this process instead (a hars
 and loop then share one GIL). Nothing here ever talks to any other address.
 
 The loop is the dry run's correction phase on the wall clock (`MonotonicClock`), built like the dry run
-builds it (`runner.devices.build_sim` on the paper-hardware protocol's first trial, at `loop_hz`): a
+builds it (`runner.lab.devices.build_sim` on the paper-hardware protocol's first trial, at `loop_hz`): a
 `SimArm` starting at the grasp pose with the gripper closed, a `ValveWorld` contact, and per tick what
-`runner.trial` does in its correction phase —
+`runner.trial.phases` does in its correction phase —
   read the arm; drain the reader and write every sample to an MCAP `TrialLog` (/ft/wrench), as the
   logger of a hardware run does; take the reader's newest sample into the valve frame and run the safety
-  checks on it and on the reader's health(); run `runner.control.haptic_step` on the simulated contact
+  checks on it and on the reader's health(); run `runner.trial.control.haptic_step` on the simulated contact
   torque (so the dry run converges as it should: the box streams noise only); send the joint targets;
   log the joint state, the command, the controller state and the loop timing.
 Safety trips are counted, not acted on, so the benchmark always runs for its full duration.
@@ -246,14 +246,14 @@ def bench_netft(
     from drivers.wrench import sensor_to_valve
     from protocols import record
     from protocols.schema import load_protocol
-    from runner.control import haptic_step
-    from runner.devices import build_sim
-    from runner.filters import LowPass
-    from runner.log import TrialLog
-    from runner.loop import FixedRateLoop
-    from runner.safety import SafetyLimits, SafetyMonitor
-    from runner.session import trial_meta
-    from runner.trial import STOP_FILTER_CUTOFF_HZ, plan_joint_targets, sensor_mount, valve_transform
+    from runner.lab.devices import build_sim
+    from runner.lab.session import trial_meta
+    from runner.log.writer import TrialLog
+    from runner.trial.control import haptic_step
+    from runner.trial.filters import LowPass
+    from runner.trial.loop import FixedRateLoop
+    from runner.trial.phases import STOP_FILTER_CUTOFF_HZ, plan_joint_targets, sensor_mount, valve_transform
+    from runner.trial.safety import SafetyLimits, SafetyMonitor
 
     if quick:
         duration_s = QUICK_DURATION_S
@@ -266,7 +266,7 @@ def bench_netft(
     if loop_hz != int(loop_hz) or not 1 <= loop_hz <= 1000:
         raise ValueError(f"loop_hz must be a whole number of Hz in 1..1000 (the protocol's rate_hz), got {loop_hz}")
 
-    # The dry run, as runner.devices builds it, already at the grasp pose with the gripper closed.
+    # The dry run, as runner.lab.devices builds it, already at the grasp pose with the gripper closed.
     import protocols
 
     protocol = load_protocol(Path(protocols.__file__).with_name(PROTOCOL_FILE), [f"controller.rate_hz={int(loop_hz)}"])

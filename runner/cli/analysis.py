@@ -1,6 +1,6 @@
 """`valve analyze` (logs → tables, summary, figures) and `valve inspect` (what is in a log).
 
-runner/cli.py wires these in with `cli_analysis.register(app)`. The library (analysis/) returns
+runner/cli/__init__.py wires these in with `analysis.register(app)`. The library (analysis/) returns
 values; this module renders them with rich. Bad input (a missing path, a file that is not MCAP, a
 log without "trial" metadata) is reported by file name with a non-zero exit, never a traceback;
 the other files are still analysed.
@@ -17,7 +17,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from runner import ui
+from runner.cli import ui
 
 # Exit codes: 0 every input analysed; 1 some input skipped (bad file, missing path) or no trial at all.
 EXIT_BAD_INPUT = 1

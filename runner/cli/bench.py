@@ -10,8 +10,8 @@ from typing import Any
 import typer
 from rich.table import Table
 
-from runner.bench import LOOP_NAMES, loop_trips
-from runner.ui import console
+from runner.bench.suite import LOOP_NAMES, loop_trips
+from runner.cli.ui import console
 
 # What the table shows, in order: (key, label, format). Every key is also in --json.
 _ROWS: tuple[tuple[str, str, str], ...] = (
@@ -91,7 +91,7 @@ def bench(
     json_path: Path | None = typer.Option(None, "--json", metavar="FILE", help="Write every figure to FILE as JSON."),
 ) -> None:
     """Measure the performance figures (control step, loops, Net F/T, dry run, MCAP, analysis; peers when installed)."""
-    from runner.bench import run_bench
+    from runner.bench.suite import run_bench
 
     def progress(text: str) -> None:
         console.print(f"[dim]… {text}[/]", highlight=False)

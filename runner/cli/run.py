@@ -6,7 +6,7 @@
 
 Nothing is touched before the protocol, the flags, the plan and the --out directory are all good: a bad
 value is reported with its file, key and reason, and no directory, log or device connection is made.
-`execute` is shared with `valve resume` (runner/cli_session.py).
+`execute` is shared with `valve resume` (runner/cli/session.py).
 """
 
 from __future__ import annotations
@@ -26,12 +26,13 @@ from rich.markup import escape
 from rich.table import Table
 
 from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
-from runner.devices import RigError, RigSpec, open_rig, preflight
-from runner.interrupt import Interrupts
-from runner.journal import ANSWER, SESSION_STOPPED
-from runner.operator import PLAN, Answer, AutoOperator, TerminalOperator
-from runner.plan import SessionPlan, plan_session
-from runner.session import (
+from runner.cli.ui import console, error
+from runner.lab.devices import RigError, RigSpec, open_rig, preflight
+from runner.lab.interrupt import Interrupts
+from runner.lab.journal import ANSWER, SESSION_STOPPED
+from runner.lab.operator import PLAN, Answer, AutoOperator, TerminalOperator
+from runner.lab.plan import SessionPlan, plan_session
+from runner.lab.session import (
     Session,
     SessionError,
     SessionObserver,
@@ -40,8 +41,7 @@ from runner.session import (
     check_new_dir,
     create_session,
 )
-from runner.trial import FINISHED, TrialResult
-from runner.ui import console, error
+from runner.trial.phases import FINISHED, TrialResult
 
 EXIT_INCOMPLETE, EXIT_BAD_INPUT = 1, 2
 

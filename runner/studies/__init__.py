@@ -1,0 +1,1 @@
+"""Studies over many simulated trials: the admittance comparison (docs/admittance.md)."""
