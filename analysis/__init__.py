@@ -1,96 +1,78 @@
 """valve analysis: trial logs (MCAP) → pandas → per-trial and per-case statistics, tables, figures.
 
-Reads logs, never devices; depends on protocols.record (the record format) only.
+Reads logs, never devices; depends on protocols.record (the record format) only. The public names below
+are imported on first use (PEP 562), so `import analysis.convergence` — which the trial path does — costs
+numpy only, not pandas and matplotlib.
 """
 
-from .figures import (
-    plot_distributions,
-    plot_lyapunov,
-    plot_n_plane,
-    plot_tilt,
-    plot_torque_plane,
-    trial_figures,
-)
-from .load import ANALYSIS_TOPICS, LoadedLog, LogError, Skipped, find_logs, load_log, load_logs
-from .metrics import (
-    DEFAULT_SETTLED_FRACTION,
-    DEFAULT_THRESHOLD_NM,
-    STATS,
-    VARIABLES,
-    TrialResult,
-    analyze_trial,
-    convergence_time,
-    correction_phase,
-    distribution,
-    last_revolution,
-    resolve_threshold,
-    settled_window,
-    vdot_factor,
-    vdot_zero_crossings,
-)
-from .report import Analysis, Report, analyze_paths, window_text, write_report
-from .signal import DEFAULT_FILTER_HZ, causal_lowpass, lowpass
-from .summary import (
-    CASE_KEYS,
-    Summary,
-    case_rows,
-    cases_table,
-    format_range,
-    included,
-    markdown_table,
-    summarize,
-    summary_markdown,
-    summary_trials,
-    table_one_rows,
-    trials_table,
-)
+from __future__ import annotations
 
-__all__ = [
-    "ANALYSIS_TOPICS",
-    "CASE_KEYS",
-    "DEFAULT_FILTER_HZ",
-    "DEFAULT_SETTLED_FRACTION",
-    "DEFAULT_THRESHOLD_NM",
-    "STATS",
-    "VARIABLES",
-    "Analysis",
-    "LoadedLog",
-    "LogError",
-    "Report",
-    "Skipped",
-    "Summary",
-    "TrialResult",
-    "analyze_paths",
-    "analyze_trial",
-    "case_rows",
-    "cases_table",
-    "causal_lowpass",
-    "convergence_time",
-    "correction_phase",
-    "distribution",
-    "find_logs",
-    "format_range",
-    "included",
-    "last_revolution",
-    "load_log",
-    "load_logs",
-    "lowpass",
-    "markdown_table",
-    "plot_distributions",
-    "plot_lyapunov",
-    "plot_n_plane",
-    "plot_tilt",
-    "plot_torque_plane",
-    "resolve_threshold",
-    "settled_window",
-    "summarize",
-    "summary_markdown",
-    "summary_trials",
-    "table_one_rows",
-    "trial_figures",
-    "trials_table",
-    "vdot_factor",
-    "vdot_zero_crossings",
-    "window_text",
-    "write_report",
-]
+import importlib
+from typing import Any
+
+# Public name -> the module that defines it.
+_HOME = {
+    "convergence_rule": "convergence",
+    "convergence_time": "convergence",
+    "ConvergenceRule": "convergence",
+    "DEFAULT_THRESHOLD_NM": "convergence",
+    "longest_stay_s": "convergence",
+    "plot_distributions": "figures",
+    "plot_lyapunov": "figures",
+    "plot_n_plane": "figures",
+    "plot_tilt": "figures",
+    "plot_torque_plane": "figures",
+    "trial_figures": "figures",
+    "ANALYSIS_TOPICS": "load",
+    "find_logs": "load",
+    "load_log": "load",
+    "load_logs": "load",
+    "LoadedLog": "load",
+    "LogError": "load",
+    "Skipped": "load",
+    "analyze_trial": "metrics",
+    "correction_phase": "metrics",
+    "DEFAULT_SETTLED_FRACTION": "metrics",
+    "distribution": "metrics",
+    "last_revolution": "metrics",
+    "settled_window": "metrics",
+    "STATS": "metrics",
+    "TrialResult": "metrics",
+    "VARIABLES": "metrics",
+    "vdot_factor": "metrics",
+    "vdot_zero_crossings": "metrics",
+    "Analysis": "report",
+    "analyze_paths": "report",
+    "Report": "report",
+    "window_text": "report",
+    "write_report": "report",
+    "causal_lowpass": "signal",
+    "DEFAULT_FILTER_HZ": "signal",
+    "lowpass": "signal",
+    "CASE_KEYS": "summary",
+    "case_rows": "summary",
+    "cases_table": "summary",
+    "format_range": "summary",
+    "included": "summary",
+    "markdown_table": "summary",
+    "summarize": "summary",
+    "Summary": "summary",
+    "summary_markdown": "summary",
+    "summary_trials": "summary",
+    "table_one_rows": "summary",
+    "trials_table": "summary",
+}
+
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _HOME:
+        value = getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+        globals()[name] = value  # once
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_HOME])

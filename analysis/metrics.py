@@ -5,17 +5,18 @@ Definitions (docs/analysis.md repeats them for the lab):
 - Correction phase: the controller-state samples from the ``/events`` phase event whose phase
   starts with "correct" up to the next phase event (inclusive); all controller-state samples
   when the log has no such event. Times below are measured from its first sample.
-- Torque-plane radius: ‖τ_xy‖ = √(τx² + τy²) of the torque the law used (in {V}, eq. 30) after a
-  causal 2nd-order Butterworth low-pass at ``filter_hz`` (default 2 Hz; 0 = unfiltered), started at
-  steady state: the runner's stop criterion filters exactly so, and a zero-phase filter's end
-  transient would flag a converged trial as not converged. The
+- Torque-plane radius: ‖τ_xy‖ of the torque the law used (in {V}, eq. 30) after the loop's causal
+  2nd-order Butterworth low-pass at 2 Hz, started at steady state: the logged
+  ``tau_radius_filtered_nm``, exactly what the runner's stop rule and end table saw. With another
+  ``filter_hz`` (0 = unfiltered) it is recomputed offline the same way (`signal.causal_lowpass`). The
   Mini40's noise alone (σ ≈ 0.6 mN·m per axis) crosses Table I's 1.3 mN·m threshold every few
   seconds, so an unfiltered radius never "stays below"; the paper's "final displayed torque plane
-  distance" is of filtered data too, and the runner's stop criterion filters the same way.
-- Convergence time: the time of the first sample from which on every sample's radius is below the
-  threshold; NaN when the last sample is not below it ("never converged"), or when it stays below
-  for less than ``min_hold_s``. The threshold is, in order: the caller's value, the protocol's
-  controller.stop.torque_radius_nm, 1.3e-3 N·m (Table I). ``held_s``: how long it stayed below.
+  distance" is of filtered data too.
+- Convergence: `analysis.convergence` (the one definition, shared with the runner and the sweep):
+  the first time after which the radius stays below the threshold for at least the hold. Threshold:
+  the caller's, the protocol's controller.stop.torque_radius_nm, else 1.3e-3 N·m (Table I); hold:
+  the caller's, the protocol's controller.stop.hold_s, else half a revolution of the spin.
+  ``held_s``: how long that stay below lasted (to the end of the phase when it never rose again).
 - End values: medians over the last half revolution of the spin (the samples whose unwrapped θ is
   within π of the last θ: one whole cycle of the torque loop); the whole phase when it is shorter.
 - Settled window: the last third (``settled_fraction``) of the correction phase, by time;
@@ -32,56 +33,34 @@ import pandas as pd
 
 from protocols import record
 
+from .convergence import DEFAULT_THRESHOLD_NM, ConvergenceRule, convergence_rule, convergence_time, longest_stay_s
 from .load import LoadedLog
 from .signal import DEFAULT_FILTER_HZ, causal_lowpass
 
 __all__ = [
     "DEFAULT_SETTLED_FRACTION",
     "DEFAULT_THRESHOLD_NM",
+    "LOOP_FILTER_HZ",
     "STATS",
     "VARIABLES",
+    "ConvergenceRule",
     "TrialResult",
     "analyze_trial",
+    "convergence_rule",
     "convergence_time",
     "correction_phase",
     "distribution",
     "last_revolution",
-    "resolve_threshold",
     "settled_window",
     "vdot_factor",
     "vdot_zero_crossings",
 ]
 
-DEFAULT_THRESHOLD_NM = 1.3e-3  # Table I's torque-plane threshold
+LOOP_FILTER_HZ = 2.0  # the runner's stop filter (runner/trial/phases.py STOP_FILTER_CUTOFF_HZ)
 DEFAULT_SETTLED_FRACTION = 1.0 / 3.0
 VARIABLES: tuple[str, ...] = ("tilt_x_deg", "tilt_y_deg", "tau_x_nm", "tau_y_nm")
 STATS: tuple[str, ...] = ("median", "q1", "q3", "min", "max")
 WINDOWS = ("settled", "whole")
-
-
-def convergence_time(t_s: np.ndarray, radius: np.ndarray, threshold: float, min_hold_s: float = 0.0) -> float:
-    """The first time after which ``radius`` stays below ``threshold``; NaN if it never does.
-
-    On sampled data: the time of the first sample such that it and every later sample are below
-    the threshold. A trace that starts below and stays below converges at its first sample; a
-    trace whose last sample is at or above the threshold never converged (NaN). NaN radii count
-    as "not below". ``min_hold_s``: also NaN when the radius stays below for less than this
-    before the trace ends (noise dipping under the threshold in the last ticks is not convergence).
-    """
-    t_s = np.asarray(t_s, dtype=float)
-    radius = np.asarray(radius, dtype=float)
-    if t_s.shape != radius.shape:
-        raise ValueError(f"t_s and radius differ in shape: {t_s.shape} vs {radius.shape}")
-    if t_s.size == 0:
-        return math.nan
-    above = ~(radius < threshold)
-    if not above.any():
-        return float(t_s[0]) if t_s[-1] - t_s[0] >= min_hold_s else math.nan
-    last_above = int(np.flatnonzero(above)[-1])
-    if last_above == t_s.size - 1:
-        return math.nan
-    tc = float(t_s[last_above + 1])
-    return tc if t_s[-1] - tc >= min_hold_s else math.nan
 
 
 def distribution(values: np.ndarray) -> dict[str, float]:
@@ -98,19 +77,6 @@ def distribution(values: np.ndarray) -> dict[str, float]:
         "min": float(v.min()),
         "max": float(v.max()),
     }
-
-
-def resolve_threshold(protocol: dict | None, threshold_nm: float | None = None) -> tuple[float, str]:
-    """The torque-plane threshold and where it came from ("given", "protocol" or "default")."""
-    if threshold_nm is not None:
-        if not (math.isfinite(threshold_nm) and threshold_nm > 0):
-            raise ValueError(f"threshold must be a finite number > 0 N·m, got {threshold_nm!r}")
-        return float(threshold_nm), "given"
-    stop = ((protocol or {}).get("controller") or {}).get("stop") or {}
-    value = stop.get("torque_radius_nm") if isinstance(stop, dict) else None
-    if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
-        return float(value), "protocol"
-    return DEFAULT_THRESHOLD_NM, "default"
 
 
 def correction_phase(state: pd.DataFrame, events: pd.DataFrame) -> tuple[pd.DataFrame, str]:
@@ -155,13 +121,13 @@ def last_revolution(theta_rad: np.ndarray, turns: float = 0.5) -> tuple[np.ndarr
     return u <= u[-1] + window, True
 
 
-def _revolution_s(t_s: np.ndarray, theta_rad: np.ndarray) -> float:
-    """Duration of one revolution of the spin, from the logged θ's mean rate; inf if it does not turn."""
-    if t_s.size < 2 or not np.isfinite(theta_rad).all():
-        return math.inf
-    u = np.unwrap(theta_rad)
-    rate = abs(u[-1] - u[0]) / (t_s[-1] - t_s[0]) if t_s[-1] > t_s[0] else 0.0
-    return 2 * math.pi / rate if rate > 0 else math.inf
+def _radius(state: pd.DataFrame, t: np.ndarray, tau_x: np.ndarray, tau_y: np.ndarray, filter_hz: float | None):
+    """‖τ_xy‖ as the loop filtered it (logged), or recomputed for another cutoff (or an older log without it)."""
+    if filter_hz == LOOP_FILTER_HZ and "tau_radius_filtered_nm" in state.columns:
+        logged = state["tau_radius_filtered_nm"].to_numpy(dtype=float)
+        if np.isfinite(logged).all():
+            return logged
+    return np.hypot(causal_lowpass(t, tau_x, filter_hz), causal_lowpass(t, tau_y, filter_hz))
 
 
 def settled_window(t_s: np.ndarray, fraction: float = DEFAULT_SETTLED_FRACTION) -> np.ndarray:
@@ -223,19 +189,19 @@ def analyze_trial(
     threshold_nm: float | None = None,
     window: str = "settled",
     settled_fraction: float = DEFAULT_SETTLED_FRACTION,
-    min_hold_s: float = 0.0,
+    hold_s: float | None = None,
     filter_hz: float | None = DEFAULT_FILTER_HZ,
 ) -> TrialResult:
     """The per-trial metrics of one log (see the module docstring for the definitions).
 
-    ``min_hold_s``: a trial converged only if its radius then stayed below the threshold for at
-    least this long until the end of the correction phase (0: the plain definition).
+    ``threshold_nm``, ``hold_s``: override the protocol's convergence rule (`analysis.convergence`).
     """
     if window not in WINDOWS:
         raise ValueError(f"window must be one of {WINDOWS}, got {window!r}")
     notes: list[str] = list(log.notes)
     meta = log.trial or {}
-    threshold, source = resolve_threshold(log.protocol, threshold_nm)
+    rule = convergence_rule(log.protocol, threshold_nm=threshold_nm, hold_s=hold_s)
+    threshold = rule.threshold_nm
     full = log.frame(record.CONTROLLER_STATE)
     state, how = correction_phase(full, log.frame(record.EVENTS))
     if how != "phase events":
@@ -260,7 +226,9 @@ def analyze_trial(
         "n_samples": len(state),
         "duration_s": math.nan,
         "threshold_nm": threshold,
-        "threshold_source": source,
+        "threshold_source": rule.threshold_source,
+        "hold_s": rule.hold_s,
+        "hold_source": rule.hold_source,
         "filter_hz": filter_hz or 0.0,
         "converged": False,
         "convergence_time_s": math.nan,
@@ -291,26 +259,27 @@ def analyze_trial(
     t_rel = t - t[0]
     tau_x = state["tau_x_nm"].to_numpy(dtype=float)
     tau_y = state["tau_y_nm"].to_numpy(dtype=float)
-    radius = np.hypot(causal_lowpass(t, tau_x, filter_hz), causal_lowpass(t, tau_y, filter_hz))
+    radius = _radius(state, t, tau_x, tau_y, filter_hz)
     n_norm = np.hypot(state["n1"].to_numpy(dtype=float), state["n2"].to_numpy(dtype=float))
     row["duration_s"] = float(t_rel[-1])
 
-    tc0 = convergence_time(t_rel, radius, threshold)
-    tc = convergence_time(t_rel, radius, threshold, min_hold_s)
+    tc = convergence_time(t_rel, radius, threshold, rule.hold_s)
     row["converged"] = bool(math.isfinite(tc))
     row["convergence_time_s"] = tc
-    row["held_s"] = float(t_rel[-1] - tc0) if math.isfinite(tc0) else math.nan
-    if not math.isfinite(tc0):
-        notes.append(f"never stayed below {threshold:.3g} N·m ({source} threshold)")
-    elif not math.isfinite(tc):
-        notes.append(f"below {threshold:.3g} N·m only for the last {row['held_s']:.2f} s (< {min_hold_s:g} s)")
+    below = radius < threshold
+    if math.isfinite(tc):
+        k = int(np.searchsorted(t_rel, tc))
+        rose = np.flatnonzero(~below[k:])
+        row["held_s"] = float((t_rel[k + rose[0] - 1] if rose.size else t_rel[-1]) - tc)
+        if rose.size:
+            notes.append(f"rose above {threshold:.3g} N·m again at {t_rel[k + rose[0]]:.1f} s")
+    elif not below.any():
+        notes.append(f"never stayed below {threshold:.3g} N·m ({rule.threshold_source} threshold)")
     else:
-        # The radius dips to zero twice a turn: staying below for less than half a turn proves little.
-        half_turn_s = 0.5 * _revolution_s(t_rel, state["theta_rad"].to_numpy(dtype=float))
-        if row["held_s"] < 0.9 * half_turn_s:  # a trial stopped half a turn after converging is fine
-            held = row["held_s"]
-            notes.append(f"below {threshold:.3g} N·m only for the last {held:.2f} s "
-                         f"(< half a turn, {half_turn_s:.1f} s)")
+        longest = longest_stay_s(t_rel, radius, threshold)
+        row["held_s"] = longest
+        notes.append(f"below {threshold:.3g} N·m for at most {longest:.2f} s, less than the hold of "
+                     f"{rule.hold_s:.3g} s ({rule.hold_source}): not converged")  # fmt: skip
 
     rev, complete = last_revolution(state["theta_rad"].to_numpy(dtype=float))
     if not complete:

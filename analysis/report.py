@@ -12,12 +12,13 @@ from pathlib import Path
 import orjson
 import pandas as pd
 
+from .convergence import ConvergenceRule
 from .figures import DEFAULT_FILTER_HZ, plot_distributions, trial_figures
 from .load import LogError, Skipped, find_logs, load_log
 from .metrics import DEFAULT_SETTLED_FRACTION, TrialResult, analyze_trial
 from .summary import Summary, cases_table, included, summarize, summary_markdown, trials_table
 
-__all__ = ["Analysis", "Report", "analyze_paths", "window_text", "write_report"]
+__all__ = ["Analysis", "Report", "analyze_paths", "rule_text", "window_text", "write_report"]
 
 
 @dataclass
@@ -59,6 +60,13 @@ def window_text(window: str, settled_fraction: float) -> str:
     return f"settled window: the last {frac} of the correction phase"
 
 
+def rule_text(row: dict) -> str:
+    """The convergence rule a trials.csv row was judged by, e.g. "‖τ_xy‖ < 0.0013 N·m (default) for ≥ 6.28 s"."""
+    rule = ConvergenceRule(float(row["threshold_nm"]), float(row["hold_s"]), str(row["threshold_source"]),
+                           str(row["hold_source"]))  # fmt: skip
+    return rule.describe()
+
+
 def _analyze_one(f: Path, params: dict) -> tuple[Path, TrialResult | None, Skipped | None, int]:
     try:
         log = load_log(f)
@@ -83,7 +91,7 @@ def analyze_paths(
     threshold_nm: float | None = None,
     window: str = "settled",
     settled_fraction: float = DEFAULT_SETTLED_FRACTION,
-    min_hold_s: float = 0.0,
+    hold_s: float | None = None,
     figures_dir: Path | None = None,
     filter_hz: float | None = DEFAULT_FILTER_HZ,
     progress: Callable[[int, int, Path], None] | None = None,
@@ -99,7 +107,7 @@ def analyze_paths(
     files, skipped = find_logs(paths)
     analysis = Analysis([], list(skipped), settled_fraction=settled_fraction, window=window)
     params = dict(threshold_nm=threshold_nm, window=window, settled_fraction=settled_fraction,
-                  min_hold_s=min_hold_s, filter_hz=filter_hz)  # fmt: skip
+                  hold_s=hold_s, filter_hz=filter_hz)  # fmt: skip
     jobs = _default_jobs() if jobs is None else max(1, jobs)
     pool = ProcessPoolExecutor(max_workers=jobs) if jobs > 1 and len(files) > 1 else None
     try:
@@ -185,12 +193,12 @@ def write_report(
     trials.to_csv(trials_csv, index=False)
     cases.to_csv(cases_csv, index=False)
 
-    thresholds = sorted({(float(r.row["threshold_nm"]), str(r.row["threshold_source"])) for r in results})
+    rules = sorted({rule_text(r.row) for r in results})
     definitions = [
         wtext[0].upper() + wtext[1:] + ".",
         "End values: medians over the last revolution of the spin.",
-        "Convergence: the first time after which the instantaneous ‖τ_xy‖ stays below the threshold "
-        "(" + ", ".join(f"{t:.3g} N·m from {s}" for t, s in thresholds) + ").",
+        "Convergence: the first time after which ‖τ_xy‖ (the loop's causal 2 Hz low-pass) stays below the "
+        "threshold for at least the hold (" + "; ".join(rules) + ").",
     ]
 
     def rel(p: Path) -> str:

@@ -8,6 +8,7 @@ small closed-loop simulation of the linearised law (ṅ = −β K (w wᵀ) n, w 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import re
 from dataclasses import dataclass
@@ -28,6 +29,7 @@ from analysis import (
     analyze_trial,
     cases_table,
     causal_lowpass,
+    convergence_rule,
     convergence_time,
     find_logs,
     format_range,
@@ -40,7 +42,10 @@ from analysis import (
     write_report,
 )
 from protocols import record
+from protocols.schema import load_protocol
 from runner.cli.analysis import register
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # ------------------------------------------------------------------------------------------------
 # Fixture generator: synthetic trials in the record format
@@ -233,7 +238,8 @@ def full_trial(tmp_path_factory) -> Written:
 
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory) -> tuple[Path, list[Written]]:
-    """2 valve positions × 3 θy0, 30 s each, with noise: the per-case tables' input."""
+    """2 valve positions × 3 θy0, 60 s each (every one converges: 15° stays below 1.3 mN·m from ~42 s), with
+    noise: the per-case tables' input."""
     d = tmp_path_factory.mktemp("grid")
     written = []
     for i, pos in enumerate(GRID_POSITIONS):
@@ -242,7 +248,7 @@ def grid(tmp_path_factory) -> tuple[Path, list[Written]]:
             written.append(
                 write_trial(
                     d / f"{pos}_{y0:+.0f}.mcap", trial_id=f"{pos}/y{y0:+.0f}", valve_position=pos,
-                    tilt_y0_deg=y0, case=str(k), duration_s=30.0, noise_nm=3e-4, seed=k, extra_topics=False,
+                    tilt_y0_deg=y0, case=str(k), duration_s=60.0, noise_nm=3e-4, seed=k, extra_topics=False,
                 )
             )  # fmt: skip
     return d, written
@@ -355,46 +361,72 @@ def test_convergence_time_of_an_exponential_decay_within_one_tick():
     t = np.arange(0, 40, dt)
     r = r0 * np.exp(-rate * t)
     expected = math.log(r0 / thr) / rate  # 18.25 s
-    tc = convergence_time(t, r, thr)
+    tc = convergence_time(t, r, thr, 0.0)
     assert expected <= tc < expected + dt
-    # Dipping below early does not count: the radius must stay below from then on.
+    assert convergence_time(t, r, thr, 21.7) == tc  # it then stays below for 40 − 18.25 = 21.75 s
+    assert math.isnan(convergence_time(t, r, thr, 21.8))  # the hold would end after the trace
+    # A dip shorter than the hold does not count; one at least as long does.
     dipped = r.copy()
-    dipped[500:520] = 0.0
-    assert convergence_time(t, dipped, thr) == tc
-    # A later excursion above moves the convergence past it.
+    dipped[500:520] = 0.0  # 5.00–5.19 s
+    assert convergence_time(t, dipped, thr, 1.0) == tc
+    assert convergence_time(t, dipped, thr, 0.19) == pytest.approx(5.0)
+    # An excursion above before the hold is complete starts the count again after it.
     spiked = r.copy()
-    spiked[3000] = 2 * thr
-    assert convergence_time(t, spiked, thr) == pytest.approx(t[3001])
-    assert convergence_time(t, np.zeros_like(t), thr) == 0.0  # below from the start
-    # min_hold_s: below for 40 − 18.25 = 21.75 s until the end of the trace.
-    assert convergence_time(t, r, thr, min_hold_s=21.0) == tc
-    assert math.isnan(convergence_time(t, r, thr, min_hold_s=22.0))
+    spiked[2000] = 2 * thr  # at 20 s, 1.75 s after the first crossing
+    assert convergence_time(t, spiked, thr, 5.0) == pytest.approx(t[2001])
+    assert convergence_time(t, spiked, thr, 1.0) == tc  # the hold was complete before the spike
+    assert convergence_time(t, np.zeros_like(t), thr, 0.0) == 0.0  # below from the start
+    # Below only in the last ticks: not converged.
+    late = np.full_like(t, 2 * thr)
+    late[-3:] = 0.0
+    assert math.isnan(convergence_time(t, late, thr, 0.5))
+    assert convergence_time(t, late, thr, 0.02) == pytest.approx(t[-3])
+
+
+def test_the_convergence_rule_comes_from_the_protocol_or_half_a_revolution():
+    stop = {"controller": {"spin_rate_rad_s": -0.5, "stop": {"torque_radius_nm": 2e-3, "hold_s": 3.9}}}
+    rule = convergence_rule(stop)
+    assert (rule.threshold_nm, rule.threshold_source, rule.hold_s, rule.hold_source) == (2e-3, "protocol", 3.9,
+                                                                                          "protocol")  # fmt: skip
+    disabled = {"controller": {"spin_rate_rad_s": -0.5, "stop": {"torque_radius_nm": 0.0, "hold_s": 0.0}}}
+    rule = convergence_rule(disabled)
+    assert (rule.threshold_nm, rule.threshold_source) == (1.3e-3, "default")
+    assert rule.hold_s == pytest.approx(math.pi / 0.5) and rule.hold_source == "half a revolution"
+    given = convergence_rule(disabled, threshold_nm=1e-3, hold_s=2.0)
+    assert (given.threshold_nm, given.hold_s, given.threshold_source, given.hold_source) == (1e-3, 2.0, "given",
+                                                                                             "given")  # fmt: skip
+    assert "6.28 s (half a revolution)" in rule.describe() and "0.0013 N·m (default)" in rule.describe()
+    with pytest.raises(ValueError, match="threshold"):
+        convergence_rule(stop, threshold_nm=-1.0)
+    with pytest.raises(ValueError, match="hold"):
+        convergence_rule(stop, hold_s=math.nan)
+    # A protocol object (the runner's) gives the same rule as its JSON (the log's).
+    protocol = load_protocol(ROOT / "protocols" / "paper-table1.toml")
+    assert convergence_rule(protocol) == convergence_rule(json.loads(protocol.to_json()))
 
 
 def test_a_trace_that_never_converges_gives_nan_and_says_so(tmp_path):
     t = np.arange(0, 10, 0.01)
-    assert math.isnan(convergence_time(t, np.full_like(t, 2e-3), 1.3e-3))
-    last_above = np.full_like(t, 1e-4)
-    last_above[-1] = 1.0
-    assert math.isnan(convergence_time(t, last_above, 1.3e-3))
+    assert math.isnan(convergence_time(t, np.full_like(t, 2e-3), 1.3e-3, 0.0))
     # A trial too short to converge: NaN, converged False, and a note naming the threshold.
     w = write_trial(tmp_path / "short.mcap", tilt_y0_deg=10.0, duration_s=6.0, extra_topics=False)
     res = analyze_trial(load_log(w.path))
     assert res.row["converged"] is False and math.isnan(res.row["convergence_time_s"])
-    assert "never stayed below 0.0013 N·m" in res.row["notes"]
+    assert "below 0.0013 N·m for at most" in res.row["notes"]  # |τ| dips to 0 twice a turn: never for the hold
     summary = summarize([res])
     assert summary.not_converged == ["p1_y+3"] and summary.n_converged == 0
-    # Noise dipping under the threshold in the last ticks: converged by the plain definition, with a
-    # note; not converged when a minimum hold is asked for.
+    # Below the threshold only in the last ticks (the issue's "last 0.23 s"): not converged, and said so.
     state = simulate(n1_0=0.05, n2_0=0.0, duration_s=10.0)
-    state["tau_x_nm"][-3:] = 0.0
-    state["tau_y_nm"][-3:] = 0.0
+    state["tau_x_nm"][:] = 2e-3  # above the threshold throughout ...
+    state["tau_y_nm"][:] = 0.0
+    state["tau_x_nm"][-3:] = 0.0  # ... but for the last three ticks
     log = load_log(write_trial(tmp_path / "late.mcap", state=state, extra_topics=False).path)
     late = analyze_trial(log, filter_hz=0).row  # the raw radius: the filter would smooth the dip away
-    assert late["converged"] and late["held_s"] == pytest.approx(0.02) and "only for the last 0.02 s" in late["notes"]
-    assert not analyze_trial(log).row["converged"]
-    held = analyze_trial(log, min_hold_s=1.0, filter_hz=0).row
-    assert not held["converged"] and math.isnan(held["convergence_time_s"]) and "(< 1 s)" in held["notes"]
+    assert not late["converged"] and math.isnan(late["convergence_time_s"])
+    assert late["held_s"] == pytest.approx(0.02) and "for at most 0.02 s, less than the hold" in late["notes"]
+    assert late["hold_s"] == pytest.approx(math.pi) and late["hold_source"] == "half a revolution"  # spin 1 rad/s
+    short_hold = analyze_trial(log, hold_s=0.015, filter_hz=0).row  # a hold that short: converged there
+    assert short_hold["converged"] and short_hold["convergence_time_s"] == pytest.approx(state["t_s"][-3])
 
 
 def test_the_filtered_radius_converges_where_sensor_noise_hides_it(tmp_path):
@@ -419,10 +451,12 @@ def test_threshold_comes_from_the_protocol_unless_given(tmp_path):
     radius = np.hypot(causal_lowpass(t, w.state["tau_x_nm"], 2.0), causal_lowpass(t, w.state["tau_y_nm"], 2.0))
     res = analyze_trial(log)
     assert (res.row["threshold_nm"], res.row["threshold_source"]) == (5e-3, "protocol")
-    assert res.row["convergence_time_s"] == convergence_time(w.state["t_s"], radius, 5e-3)
+    hold = res.row["hold_s"]
+    assert hold == pytest.approx(math.pi) and res.row["hold_source"] == "half a revolution"
+    assert res.row["convergence_time_s"] == convergence_time(w.state["t_s"], radius, 5e-3, hold)
     given = analyze_trial(log, threshold_nm=2e-3)
     assert (given.row["threshold_nm"], given.row["threshold_source"]) == (2e-3, "given")
-    assert given.row["convergence_time_s"] == convergence_time(w.state["t_s"], radius, 2e-3)
+    assert given.row["convergence_time_s"] == convergence_time(w.state["t_s"], radius, 2e-3, hold)
     assert given.row["convergence_time_s"] > res.row["convergence_time_s"]
     w0 = write_trial(tmp_path / "p0.mcap", duration_s=2.0, torque_radius_nm=0.0, extra_topics=False)
     assert analyze_trial(load_log(w0.path)).row["threshold_source"] == "default"  # 0 disables the stop
@@ -613,7 +647,7 @@ def test_cli_analyze_reports_bad_input_by_file_and_still_analyses_the_rest(cli, 
     assert f'{anon}: no "trial" metadata record' in res.output
     assert f"{missing}: no such file or directory" in res.output
     assert "1 trial(s) analysed, 3 skipped" in res.output
-    assert "not converged: p1_y+3" in res.output and "never stayed below" in res.output  # 8 s is too short
+    assert "not converged: p1_y+3" in res.output and "less than the hold" in res.output  # 8 s is too short
     assert pd.read_csv(out / "trials.csv")["file"].tolist() == [str(good)]
     assert "notmcap.mcap" in (out / "summary.md").read_text(encoding="utf-8")  # skipped files listed
 

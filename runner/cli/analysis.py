@@ -53,10 +53,12 @@ def analyze(
     settled_fraction: float = typer.Option(
         1 / 3, help="The settled window's share of the correction phase.", show_default="1/3"
     ),
-    min_hold: float = typer.Option(
-        0.0,
+    hold: float | None = typer.Option(
+        None,
+        "--hold",
         "--min-hold",
-        help="Seconds the radius must then stay below the threshold, until the trial ends, to count as converged.",
+        help="Seconds the radius must stay below the threshold to count as converged (default: the protocol's "
+        "controller.stop.hold_s when set, else half a revolution of the spin).",
     ),
     filter_hz: float = typer.Option(
         2.0, help="Butterworth low-pass cutoff for the torque-plane radius and plots, Hz (0: off)."
@@ -70,6 +72,7 @@ def analyze(
 ) -> None:
     """Analyse trial logs: per-trial and per-case statistics, the paper's summary, figures."""
     from analysis import analyze_paths, case_rows, summary_trials, table_one_rows, write_report
+    from analysis.report import rule_text
 
     console, err = _consoles()
     if window not in ("settled", "whole"):
@@ -78,8 +81,8 @@ def analyze(
         raise typer.BadParameter(f"must be in (0, 1], got {settled_fraction}", param_hint="--settled-fraction")
     if threshold is not None and not (math.isfinite(threshold) and threshold > 0):
         raise typer.BadParameter(f"must be a number > 0 N·m, got {threshold}", param_hint="--threshold")
-    if not (math.isfinite(min_hold) and min_hold >= 0):
-        raise typer.BadParameter(f"must be a number >= 0 s, got {min_hold}", param_hint="--min-hold")
+    if hold is not None and not (math.isfinite(hold) and hold >= 0):
+        raise typer.BadParameter(f"must be a number >= 0 s, got {hold}", param_hint="--hold")
     if out.exists() and not out.is_dir():
         err.print(f"[red]error:[/] {escape(str(out))}: --out exists and is not a directory")
         raise typer.Exit(EXIT_BAD_INPUT)
@@ -105,7 +108,7 @@ def analyze(
                 threshold_nm=threshold,
                 window=window,
                 settled_fraction=settled_fraction,
-                min_hold_s=min_hold,
+                hold_s=hold,
                 figures_dir=(out / "figures") if figures else None,
                 filter_hz=filter_hz if filter_hz > 0 else None,
                 progress=advance,
@@ -121,6 +124,9 @@ def analyze(
     kept = summary_trials(report.trials, summary)
     if len(kept):
         console.print(_table("Per trial (Table I)", *table_one_rows(kept, summary)))
+    if analysis.results:  # the rule behind every "converged" above (analysis.convergence)
+        rules = sorted({rule_text(r.row) for r in analysis.results})
+        console.print("converged: " + escape("; ".join(rules)), soft_wrap=True, highlight=False)
     if len(report.cases):
         console.print(_table("Per case: medians over the window", *case_rows(report.cases, quartiles=False)))
         console.print(summary.sentence)

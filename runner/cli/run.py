@@ -208,9 +208,12 @@ def print_summary(results: list[TrialResult]) -> None:
             _fmt(r.final_tilt_x_deg, "+.3f"),
             _fmt(r.final_tilt_y_deg, "+.3f"),
             _fmt(r.final_tau_radius_nm, ".2e"),
-            _fmt(r.convergence_time_s, ".1f"),
+            _fmt(r.convergence_time_s, ".1f") if r.convergence_time_s is not None else "no",
             escape(r.reason),
         )
+    rules = sorted({r.convergence_rule for r in results if r.convergence_rule})
+    if rules:  # the same rule `valve analyze` judges the logs by (analysis.convergence)
+        table.caption = "converged: " + "; ".join(rules)
     console.print(table)
 
 

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from analysis.convergence import convergence_rule, convergence_time
 from drivers import kinematics as kin
 from drivers.base import Arm, JointState, WrenchSensor
 from drivers.clock import Clock
@@ -65,7 +66,8 @@ class TrialResult:
     final_tilt_x_deg: float = float("nan")
     final_tilt_y_deg: float = float("nan")
     final_tau_radius_nm: float = float("nan")
-    convergence_time_s: float | None = None
+    convergence_time_s: float | None = None  # analysis.convergence's definition; None: not converged
+    convergence_rule: str = ""  # the threshold and hold it was judged by
     overruns: int = 0
     path: str = ""
     timing: dict[str, float] = field(default_factory=dict)
@@ -155,6 +157,9 @@ class _TrialRun:
         self.torque_v: np.ndarray | tuple[float, float, float] | None = None  # the torque on the valve, in {V}
         self.capture = LogCapture()
         self._next_flush_s = FLUSH_EVERY_S
+        # The correction phase's (time since its start, filtered ‖τ_xy‖), judged by analysis.convergence at the end.
+        self.trace_t_s: list[float] = []
+        self.trace_radius_nm: list[float] = []
 
     # -- logging ------------------------------------------------------------------------------
     def _log_time(self, t_clock_ns: int) -> int:
@@ -344,6 +349,8 @@ class _TrialRun:
                 "tau_radius_filtered_nm": radius,
                 "correction_rate_rad_s": beta * rate_per_beta,
             })  # fmt: skip
+            self.trace_t_s.append(t_c)  # as logged just above
+            self.trace_radius_nm.append(radius)
             self.close_tick(tick)
             r.final_n = math.hypot(n1, n2)
             r.final_tilt_x_deg, r.final_tilt_y_deg = tilt_x_deg, tilt_y_deg
@@ -351,12 +358,19 @@ class _TrialRun:
             if stop.torque_radius_nm > 0.0:
                 below = radius < stop.torque_radius_nm
                 below_since = (t_c if below_since is None else below_since) if below else None
-                r.convergence_time_s = below_since
                 if below_since is not None and t_c - below_since >= stop.hold_s and t_c >= stop.min_duration_s:
                     self.event(record.EVENT_MESSAGE, f"stop criterion met: ‖τ_xy‖ < {stop.torque_radius_nm} N·m")
                     return
             if t_c + self.dt > ctrl.duration_s + 1e-9:
                 return
+
+    def judge_convergence(self) -> None:
+        """The run's verdict, by the one definition `valve analyze` and the sweep use (analysis.convergence)."""
+        rule = convergence_rule(self.protocol)
+        tc = convergence_time(np.asarray(self.trace_t_s), np.asarray(self.trace_radius_nm), rule.threshold_nm,
+                              rule.hold_s)  # fmt: skip
+        self.result.convergence_time_s = tc if math.isfinite(tc) else None
+        self.result.convergence_rule = rule.describe()
 
     def planned_targets(self) -> tuple[np.ndarray, np.ndarray]:
         """IK from where the arm is, checked against the joint limits before anything moves."""
@@ -452,6 +466,7 @@ def _close_log(run: _TrialRun, r: TrialResult) -> None:
     run._log_closed = True
     with contextlib.suppress(Exception):  # the records raised while stopping; never mask the real error
         run.write_captured()
+    run.judge_convergence()
     r.ticks = run.loop.stats.ticks
     r.duration_s = run._t_s(run.s.clock.now_ns())
     r.overruns = run.loop.stats.overruns
