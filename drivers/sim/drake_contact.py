@@ -33,7 +33,7 @@ from drivers.sim.valve import equilibrium_valve_angle, gripper_frame
 from drivers.sim.world import ContactModel, ContactParams, SpringContact
 
 INSTALL_HINT = "pip install -e '.[drake]'"
-DEFAULT_PARAMS_PATH = Path(__file__).resolve().parents[2] / "data" / "physics" / "drake-default.toml"
+DEFAULT_PARAMS_PATH = Path(__file__).resolve().with_name("drake-default.toml")  # package data: in a wheel too
 PHYSICS_KINDS = ("spring", "drake")
 
 _VALVE_MASS_KG = 0.01  # irrelevant to a static solve; a continuous plant only needs a valid inertia
@@ -91,7 +91,7 @@ def require_pydrake() -> None:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class DrakeContactParams:
-    """The Drake scene. k, r_G, r_V are the protocol's; the rest is data/physics/drake-default.toml's."""
+    """The Drake scene. k, r_G, r_V are the protocol's; the rest is drivers/sim/drake-default.toml's."""
 
     k_n_per_m: float  # the spring model's k that this scene matches (eq. 8)
     r_g_m: float  # finger centres at ±r_G on x_G
@@ -154,7 +154,7 @@ class DrakeContactParams:
     def from_sim(
         cls, k_n_per_m: float, r_g_m: float, r_v_m: float, *, path: str | Path | None = None, **keys: Any
     ) -> DrakeContactParams:
-        """From the protocol's sim values, the data file (`path`, default data/physics/drake-default.toml)
+        """From the protocol's sim values, the data file (`path`, default drivers/sim/drake-default.toml)
         and explicit drake keys (which win over the file)."""
         values = dict(load_params_file(path))
         values.update(keys)
@@ -438,7 +438,7 @@ def make_contact_model(kind: str, sim_config: _SimValues, *, params_path: str | 
     """The valve world's contact physics: "spring" (eqs. 1–13, the default) or "drake" (needs the extra).
 
     sim_config is the protocol's protocols.schema.SimConfig; params_path a drake parameter file (default
-    data/physics/drake-default.toml). Raises ValueError for an unknown kind, ImportError (with the install
+    drivers/sim/drake-default.toml). Raises ValueError for an unknown kind, ImportError (with the install
     command) for "drake" without pydrake.
     """
     if kind == "spring":

@@ -26,6 +26,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
+from protocols.shipped import resolve_protocol, shipped_protocols
 from runner.cli.ui import console, error
 from runner.lab.devices import RigError, RigSpec, open_rig, preflight
 from runner.lab.interrupt import Interrupts
@@ -89,8 +90,9 @@ def console_logging() -> Iterator[None]:
 
 
 def load_checked(protocol_path: Path, overrides: list[str]) -> Protocol:
+    """PROTOCOL as a file, else a shipped protocol by name; every problem in one line, exit 2."""
     try:
-        return load_protocol(protocol_path, overrides)
+        return load_protocol(resolve_protocol(protocol_path), overrides)
     except ProtocolError as exc:
         fail(str(exc))
 
@@ -332,7 +334,9 @@ def plan_prompt(n: int, spec: RigSpec, out: Path) -> str:
 
 # Commands -----------------------------------------------------------------------------------------
 
-_PROTOCOL = typer.Argument(..., metavar="PROTOCOL", help="Protocol file (TOML).")
+_PROTOCOL = typer.Argument(
+    ..., metavar="PROTOCOL", help="A protocol file (TOML), or the name of a shipped one (`valve protocols`)."
+)
 _SET = typer.Option([], "--set", help="Override a protocol value: dotted.key=value (recorded in the session).")
 _LIMIT = typer.Option(0, "--limit", min=0, help="Only the first N trials (0 = all).")
 
@@ -415,6 +419,19 @@ def plan(
         raise typer.Exit(EXIT_BAD_INPUT)
 
 
+def protocols() -> None:
+    """List the protocols shipped with valve: PROTOCOL may name one instead of a file (`valve run paper-table1`)."""
+    table = Table(title="Shipped protocols (PROTOCOL may be the name)", title_justify="left")
+    table.add_column("name", no_wrap=True)
+    table.add_column("description")
+    for p in shipped_protocols():
+        table.add_row(escape(p.name), escape(p.description))
+    console.print(table)
+    if shipped := shipped_protocols():
+        console.print(f"in {escape(str(shipped[0].path.parent))}", highlight=False, soft_wrap=True)
+
+
 def register(app: typer.Typer) -> None:
     app.command(name="run")(run)
     app.command(name="plan")(plan)
+    app.command(name="protocols")(protocols)

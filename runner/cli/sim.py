@@ -118,7 +118,7 @@ def compare_physics(
         _DEFAULT_PROTOCOL, "--protocol", help="Protocol whose sim k, r_G, r_V both backends use."
     ),
     params: Path | None = typer.Option(
-        None, "--params", help="Drake parameter file (default: data/physics/drake-default.toml)."
+        None, "--params", help="Drake parameter file (default: drivers/sim/drake-default.toml)."
     ),
 ) -> None:
     """Sweep θ over a turn at a few tilts with the spring model and Drake; write the table and the loci."""

@@ -136,7 +136,7 @@ class RigSpec:
     realtime: bool = False  # the all-simulated rig on the wall clock (the others always are)
     robot_host: str = ""
     physics: str = "spring"  # the simulated valve's contact model: "spring" or "drake"
-    physics_params: str = ""  # a Drake parameter file (data/physics/drake-default.toml when empty)
+    physics_params: str = ""  # a Drake parameter file (drivers/sim/drake-default.toml when empty)
     netft_host: str = ""
     netft_port: int = NETFT_RDT_PORT
     netft_http_port: int = NETFT_HTTP_PORT
