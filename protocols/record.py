@@ -6,13 +6,35 @@ start on the trial's clock (simulated or monotonic), so a log plots the same eit
 
 Bump LOG_SCHEMA_VERSION on any change that a reader could notice; adding a field is a minor
 change, renaming or removing one is a major change.
+
+A log holds every input the trial's controller read, so that `valve replay` can feed today's code the
+same inputs and compare its commands with the logged ones (docs/replay.md):
+- the protocol (the "protocol" record) and the trial in it ("trial": trial_id, seed);
+- the clock: each tick starts at its /robot/joint_state's log time, and its /loop/timing holds the
+  tick's t_s, lateness and compute time (which decide an overrun);
+- the arm: the trial reads it in ticks only (/robot/joint_state), and once before the first tick, with
+  the valve pose, the sensor mount and the clock's kind (/trial/setup);
+- the sensor: the torque a tick uses is the newest /ft/wrench sample written by then (a tick's own
+  samples follow its /robot/joint_state, in file order); its health and the operator's stop are
+  recorded where they ended the trial (the outcome's reason and "interrupted").
+The controller's own state (the stop filter, the admittance policy's references, the integrated
+position command, the unwrapped spin angle) starts from fixed values at a known tick and is a function
+of these inputs, so it is derived, not logged.
+
+Versions:
+- 1.0: the first format.
+- 1.1: adds the /trial/setup topic (one message before the first tick: the clock's kind, T_V^R, the sensor
+  mount, the arm's joint state the trial planned from) and the outcome key "interrupted"; from 1.1 the
+  trial reads its torque from the newest sample it logged (not a newer one that arrived meanwhile) and
+  reads the arm only in ticks and once at the start, so every input is in the log. 1.0 logs are read as
+  before; replay derives their setup from the protocol and the first tick (exact on the simulated clock).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-LOG_SCHEMA_VERSION = "1.0"
+LOG_SCHEMA_VERSION = "1.1"
 # Major versions a reader of this release understands (a minor bump only adds fields).
 SUPPORTED_LOG_SCHEMA_MAJORS = ("1",)
 MESSAGE_ENCODING = "json"
@@ -25,6 +47,7 @@ JOINT_STATE = "/robot/joint_state"  # measured joint state, one per tick
 JOINT_COMMAND = "/robot/joint_command"  # the command sent to the arm, one per tick
 LOOP_TIMING = "/loop/timing"  # period, compute time and lateness of every tick
 EVENTS = "/events"  # phase changes, operator prompts, safety trips, messages
+TRIAL_SETUP = "/trial/setup"  # one message before the first tick: what the trial runs with beyond the protocol (1.1)
 
 # Metadata record names and keys -------------------------------------------------------------------
 META_TRIAL = "trial"
@@ -48,6 +71,9 @@ TRIAL_KEYS = (
 # Written when the trial ends (a second metadata record, so a truncated log still has "trial").
 META_OUTCOME = "outcome"
 OUTCOME_KEYS = ("status", "reason", "ticks", "duration_s", "overruns", "finished_utc")
+# Also in the outcome (1.1): "interrupted", True when an operator's or the session's stop request ended the trial
+# (an input from outside the trial, which replay serves at the tick it came), False otherwise.
+OUTCOME_INTERRUPTED = "interrupted"
 # Provenance the session runner adds to the "trial" record, beside TRIAL_KEYS ("" when unknown).
 RUN_KEYS = (
     "hostname",  # the computer that ran the trial
@@ -65,6 +91,14 @@ EVENT_MESSAGE = "message"
 EVENT_PROMPT = "prompt"
 EVENT_SAFETY = "safety"
 EVENT_LOG = "log"  # a Python logging record (level, logger, message) raised during the trial
+
+# What `valve replay --out DIR` writes beside a log's own topics: the recomputed messages under this prefix
+# (e.g. /replay/robot/joint_command, same schema), and a metadata record saying how they were made.
+REPLAY_PREFIX = "/replay"
+META_REPLAY = "replay"  # mode ("regression" or "what-if"), overrides, tolerance_rad_s, source, software_version
+# Clock kinds on /trial/setup.
+CLOCK_SIMULATED = "simulated"
+CLOCK_WALL = "wall"
 
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
@@ -163,6 +197,22 @@ TOPICS: dict[str, Topic] = {
             "valve.Event",
             {"t_s": _NUM, "kind": _STR, "phase": _STR, "text": _STR},
             "Phase changes, prompts, safety trips and messages",
+        ),
+        Topic(
+            TRIAL_SETUP,
+            "valve.TrialSetup",
+            {
+                "t_s": _NUM,
+                "clock": _STR,  # CLOCK_SIMULATED or CLOCK_WALL
+                "t_valve_in_base": _vec(16),  # T_V^R the law used (eq. 19, 29), row-major 4×4
+                "sensor_rotation_in_valve": _vec(9),  # R_S^V of the sensor mount, row-major 3×3
+                "sensor_origin_in_valve_m": _vec(3),
+                "sensor_sign": _NUM,
+                "q_start_rad": _vec(7),  # the arm's joints when the trial planned its moves (before the first tick)
+                "qd_start_rad_s": _vec(7),
+                "start_t_s": _NUM,  # when that joint state was measured
+            },
+            "What the trial runs with beyond the protocol, once, before its first tick",
         ),
     )
 }

@@ -3,6 +3,10 @@
 Deadlines are absolute (start + i·period), so errors never accumulate. A tick that starts more
 than one period late skips the deadlines it missed instead of bursting to catch up: a controller
 must never send a flurry of stale commands.
+
+A tick's compute time is measured with time.perf_counter_ns, unless the clock has a `work_timer_ns()`
+of its own: the replay clock (drivers/replay.py) serves the compute times a log recorded, so an overrun
+is decided as it was in the logged trial.
 """
 
 from __future__ import annotations
@@ -85,6 +89,7 @@ class FixedRateLoop:
         self._last_start_ns: int | None = None
         self._streak = 0
         self.stats = LoopStats()
+        self._work_ns = getattr(clock, "work_timer_ns", time.perf_counter_ns)
 
     def wait(self) -> Tick:
         clock = self.clock
@@ -102,10 +107,10 @@ class FixedRateLoop:
         self._next += 1
         period = self.period_s if self._last_start_ns is None else (now - self._last_start_ns) * 1e-9
         self._last_start_ns = now
-        return Tick(index, now, (now - self._start_ns) * 1e-9, period, late * 1e-9, time.perf_counter_ns())
+        return Tick(index, now, (now - self._start_ns) * 1e-9, period, late * 1e-9, self._work_ns())
 
     def done(self, tick: Tick) -> TickTiming:
-        compute_s = (time.perf_counter_ns() - tick._wall_start_ns) * 1e-9
+        compute_s = (self._work_ns() - tick._wall_start_ns) * 1e-9
         # On a simulated clock, time only moves when the loop sleeps: nothing can be late.
         overrun = not self.clock.simulated and (compute_s > self.period_s or tick.lateness_s > self.period_s)
         st = self.stats

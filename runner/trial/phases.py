@@ -8,6 +8,10 @@ Python logging records raised while the trial runs (from any thread: drivers log
 queued and written to the log's /events by the loop's thread, which alone owns the writer. The log is
 flushed every FLUSH_EVERY_S of trial time and before an operator prompt, so a killed process loses at
 most that much of the trial (`valve recover` salvages the rest).
+
+Every input the controller reads is in the log (protocols/record.py): the arm is read in ticks only, and
+once before the first tick (/trial/setup); the torque comes from the newest sample the trial logged. So
+`valve replay` can run this code, unchanged, on a log's inputs (drivers/replay.py).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from drivers import kinematics as kin
-from drivers.base import Arm, JointState, WrenchSensor
+from drivers.base import Arm, JointState, WrenchSample, WrenchSensor
 from drivers.clock import Clock
 from drivers.sim.valve import _spin_angle_scalars
 from drivers.wrench import SensorMountFrame, sensor_to_valve
@@ -54,6 +58,10 @@ class TrialAbort(Exception):
     """A safety trip or an operator interrupt: the trial ends as aborted with this reason."""
 
 
+class TrialInterrupted(TrialAbort):
+    """The operator's or the session's stop request (from outside the trial): the outcome says "interrupted"."""
+
+
 @dataclass
 class TrialResult:
     trial_id: str
@@ -67,6 +75,7 @@ class TrialResult:
     final_tau_radius_nm: float = float("nan")
     convergence_time_s: float | None = None
     overruns: int = 0
+    interrupted: bool = False  # a stop request ended it (TrialInterrupted)
     path: str = ""
     timing: dict[str, float] = field(default_factory=dict)
     wall_s: float = 0.0
@@ -153,6 +162,7 @@ class _TrialRun:
         self.result = TrialResult(setup.trial.trial_id, FAILED)
         self.state: JointState | None = None
         self.torque_v: np.ndarray | tuple[float, float, float] | None = None  # the torque on the valve, in {V}
+        self.newest: WrenchSample | None = None  # the newest wrench sample logged: the one the torque comes from
         self.capture = LogCapture()
         self._next_flush_s = FLUSH_EVERY_S
 
@@ -183,9 +193,12 @@ class _TrialRun:
 
     # -- one tick's I/O -----------------------------------------------------------------------
     def log_wrenches(self) -> None:
-        """Every wrench sample since the last drain, to /ft/wrench."""
+        """Every wrench sample since the last drain, to /ft/wrench; the newest becomes `self.newest`."""
         log = self.s.log
-        for w in self.s.sensor.drain():
+        samples = self.s.sensor.drain()
+        if samples:
+            self.newest = samples[-1]
+        for w in samples:
             f, t = w.force_n, w.torque_nm
             log.write(record.FT_WRENCH, self._log_time(w.t_mono_ns), {
                 "t_s": self._t_s(w.t_mono_ns), "fx_n": f[0], "fy_n": f[1], "fz_n": f[2],
@@ -202,7 +215,9 @@ class _TrialRun:
             "t_s": self._t_s(state.t_mono_ns), "q_rad": state.q_rad, "qd_rad_s": state.qd_rad_s,
         })  # fmt: skip
         self.log_wrenches()
-        latest = s.sensor.latest()
+        # The newest sample logged, not sensor.latest(): one that arrived since the drain is logged (and used)
+        # next tick, so the torque a tick used is always in its log (replay reads it there).
+        latest = self.newest
         self.torque_v = None
         if latest is not None:
             if s.mount.is_identity:  # sensor_to_valve's identity case, without its two arrays
@@ -217,7 +232,7 @@ class _TrialRun:
         if reason:
             raise TrialAbort(reason)
         if s.stop_requested():
-            raise TrialAbort((s.stop_reason() if s.stop_reason else "") or "interrupted by the operator")
+            raise TrialInterrupted((s.stop_reason() if s.stop_reason else "") or "interrupted by the operator")
 
     def command(self, tick: Tick, qd: np.ndarray) -> None:
         reason = self.safety.check_command(qd)
@@ -253,14 +268,14 @@ class _TrialRun:
     # -- phases -------------------------------------------------------------------------------
     def move(self, phase: str, q_goal: np.ndarray) -> None:
         self.set_phase(phase)
-        distance = float(np.max(np.abs(q_goal - self.s.arm.read_state().q_rad)))
-        timeout_s = 3.0 * distance / (self.cap * SPEED_MARGIN) + 3.0
-        start = None
+        start = timeout_s = None
         while True:
             tick = self.loop.wait()
-            start = tick.t_s if start is None else start
             self.sense(tick)
             err = q_goal - self.state.q_rad
+            if start is None:  # the timeout from the move's first measurement (the arm is read in ticks only)
+                start = tick.t_s
+                timeout_s = 3.0 * float(np.max(np.abs(err))) / (self.cap * SPEED_MARGIN) + 3.0
             if float(np.max(np.abs(err))) < MOVE_TOLERANCE_RAD:
                 self.command(tick, np.zeros(7))
                 self.close_tick(tick)
@@ -358,10 +373,24 @@ class _TrialRun:
             if t_c + self.dt > ctrl.duration_s + 1e-9:
                 return
 
+    def log_setup(self, start: JointState) -> None:
+        """/trial/setup: what the trial runs with beyond the protocol, and the arm's state it plans from."""
+        s, m = self.s, self.s.mount
+        now = s.clock.now_ns()
+        s.log.write(record.TRIAL_SETUP, self._log_time(now), {
+            "t_s": self._t_s(now), "clock": record.CLOCK_SIMULATED if s.clock.simulated else record.CLOCK_WALL,
+            "t_valve_in_base": np.ravel(s.t_valve_in_base),
+            "sensor_rotation_in_valve": np.ravel(m.rotation_sensor_in_valve),
+            "sensor_origin_in_valve_m": m.origin_in_valve_m, "sensor_sign": m.sign,
+            "q_start_rad": start.q_rad, "qd_start_rad_s": start.qd_rad_s, "start_t_s": self._t_s(start.t_mono_ns),
+        })  # fmt: skip
+
     def planned_targets(self) -> tuple[np.ndarray, np.ndarray]:
         """IK from where the arm is, checked against the joint limits before anything moves."""
+        start = self.s.arm.read_state()  # the trial's one read of the arm outside a tick: logged
+        self.log_setup(start)
         try:
-            q_pre, q_grasp = plan_joint_targets(self.protocol, self.s.trial, self.s.arm.read_state().q_rad)
+            q_pre, q_grasp = plan_joint_targets(self.protocol, self.s.trial, start.q_rad)
             for name, q in (("pre-grasp", q_pre), ("grasp", q_grasp)):
                 try:
                     kin.check_joint_limits(q, margin_rad=PLAN_MARGIN_RAD)
@@ -383,7 +412,7 @@ class _TrialRun:
             raise TrialAbort(f"the operator did not confirm the grasp ({answer.note})")
 
     def retract_target(self) -> np.ndarray:
-        q = self.s.arm.read_state().q_rad
+        q = self.state.q_rad  # the last tick's measurement (logged), taken while the arm held still
         tool = kin.forward_kinematics(q, self.protocol.arm.tool_offset_m)
         back = tool @ kin.transform(np.eye(3), [0.0, 0.0, -self.protocol.arm.approach_offset_m])
         return kin.inverse_kinematics(back, q, self.protocol.arm.tool_offset_m)
@@ -421,7 +450,7 @@ def run_trial(setup: TrialSetup) -> TrialResult:
     try:
         run.run()
     except TrialAbort as exc:
-        r.status, r.reason = ABORTED, str(exc)
+        r.status, r.reason, r.interrupted = ABORTED, str(exc), isinstance(exc, TrialInterrupted)
     except BaseException as exc:  # KeyboardInterrupt included: stop, record, re-raise
         r.status, r.reason = FAILED, f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
         raise
@@ -462,6 +491,7 @@ def _close_log(run: _TrialRun, r: TrialResult) -> None:
         "ticks": r.ticks,
         "duration_s": f"{r.duration_s:.6f}",
         "overruns": r.overruns,
+        record.OUTCOME_INTERRUPTED: r.interrupted,
         "final_n": r.final_n,
         "final_tau_radius_nm": r.final_tau_radius_nm,
         "convergence_time_s": "" if r.convergence_time_s is None else r.convergence_time_s,
