@@ -610,7 +610,9 @@ def _check_consistency(p: Protocol, ctx: _Context) -> None:
             )
 
 
-def _build_protocol(raw: Mapping[str, Any], ctx: _Context, overrides: tuple[str, ...]) -> Protocol:
+def _build_protocol(
+    raw: Mapping[str, Any], ctx: _Context, overrides: tuple[str, ...], cases: tuple[Case, ...] | None = None
+) -> Protocol:
     header = _build(_Header, raw, "", ctx, extra_keys=sorted(_TOP_TABLES))
     protocol = Protocol(
         name=header.name,
@@ -623,9 +625,41 @@ def _build_protocol(raw: Mapping[str, Any], ctx: _Context, overrides: tuple[str,
         sensor=_build(SensorMount, raw.get("sensor", {}), "sensor", ctx),
         sim=_build(SimConfig, raw.get("sim", {}), "sim", ctx),
         valve_positions=_build_valves(raw, ctx),
-        cases=_build_cases(raw, ctx),
+        cases=_build_cases(raw, ctx) if cases is None else cases,
         source=ctx.source,
         overrides=overrides,
     )
     _check_consistency(protocol, ctx)
     return protocol
+
+
+# A resolved protocol back from its JSON -------------------------------------------------------------
+
+
+def protocol_from_dict(data: Mapping[str, Any], *, source: str, overrides: Iterable[str] = ()) -> Protocol:
+    """The Protocol that `Protocol.to_dict()` (e.g. a log's "protocol" record) describes, with `overrides`.
+
+    Validated as a protocol file is; a case given with both its tilts and its (n1, n2), as to_dict writes
+    it, keeps all four values as they are, so the result hashes the same as the protocol that wrote them.
+    Raises ProtocolError naming `source`, the key and the reason."""
+    ctx = _Context(source, {})
+    raw = json.loads(json.dumps(data))  # a deep copy of plain JSON values
+    if not isinstance(raw, dict):
+        raise ctx.fail("", "must be a JSON object (a resolved protocol)")
+    overrides = tuple(overrides)
+    for given in overrides:
+        _apply_override(raw, given, ctx)
+    built: list[Case] = []
+    for i, table in enumerate(_array_of_tables(raw, "cases", ctx)):
+        if all(k in table for k in _CASE_KEYS):  # the resolved form: every value kept exactly
+            _check_keys(table, _CASE_KEYS, f"cases[{i}]", ctx)
+            name = _coerce(table["name"], "str", 0, f"cases[{i}].name", ctx)
+            values = [_coerce(table[k], "float", 0, f"cases[{i}].{k}", ctx) for k in _CASE_KEYS[1:]]
+            n1_0, n2_0, tilt_x0_deg, tilt_y0_deg = values
+            built.append(Case(name, tilt_x0_deg, tilt_y0_deg, n1_0, n2_0))
+        else:
+            built.append(_build_case(table, i, ctx))
+    if not built:
+        raise ctx.fail("cases", "no cases")
+    _check_unique([c.name for c in built], "cases", ctx)
+    return _build_protocol({k: v for k, v in raw.items() if k != "cases"}, ctx, overrides, tuple(built))
