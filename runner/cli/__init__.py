@@ -28,6 +28,7 @@ from runner.cli import (  # noqa: E402
     analysis,
     bench,
     netft,
+    replay,
     robot,
     run,
     session,
@@ -38,6 +39,7 @@ run.register(app)
 session.register(app)
 analysis.register(app)
 bench.register(app)
+replay.register(app)
 
 
 @app.command()
