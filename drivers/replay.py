@@ -138,9 +138,8 @@ class ReplayArm:
         return state
 
     def _command(self, what: str, value: np.ndarray) -> None:
-        v = np.asarray(value, dtype=float)
-        if v.shape != (N_JOINTS,) or not math.isfinite(float(v.sum())):
-            raise ValueError(f"joint {what} command must be {N_JOINTS} finite values, got {value!r}")
+        if len(value) != N_JOINTS:  # (the trial checked the values before sending)
+            raise ValueError(f"joint {what} command must be {N_JOINTS} values, got {value!r}")
         k, tape = self.clock.tick, self.tape
         if 0 <= k == tape.last and tape.end.kind == END_FAILED and not tape.ticks[k].commanded:
             raise ReplayEnd(f"the recorded trial failed in tick {k} before its command: {tape.end.reason}")

@@ -17,8 +17,11 @@ docs/replay.md explains what is compared, the tolerance, and why on every clock 
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 import time
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +39,8 @@ REGRESSION, WHAT_IF = "regression", "what-if"
 COMPARED_TOPICS = (record.JOINT_COMMAND, record.CONTROLLER_STATE, record.LOOP_TIMING)
 _EXACT_FIELDS = {record.JOINT_COMMAND: ("mode",), record.LOOP_TIMING: ("tick", "overrun")}
 
-__all__ = ["DEFAULT_TOLERANCE_RAD_S", "Difference", "LogRefused", "Recorder", "ReplayReport", "replay_log"]
+__all__ = ["DEFAULT_TOLERANCE_RAD_S", "Difference", "LogRefused", "Recorder", "Refused", "ReplayReport", "replay_log",
+           "replay_logs"]
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,7 @@ class ReplayReport:
     wall_s: float  # what the replay took
     recorder: Recorder | None = None  # the recomputed messages (for --out)
     recorded: RecordedTrial | None = None
+    written: tuple[Path, ...] = ()  # the files replay_to wrote
 
     @property
     def differs(self) -> bool:
@@ -95,8 +100,7 @@ class Recorder:
     def __init__(self, devices: ReplayDevices, path: Path) -> None:
         self._clock = devices.clock
         self.path = path
-        self.by_tick: dict[str, dict[int, dict[str, Any]]] = {t: {} for t in COMPARED_TOPICS}
-        self.messages: list[tuple[int, str, dict[str, Any]]] = []  # (tick, topic, message), in order
+        self.by_tick: dict[str, dict[int, dict[str, Any]]] = {t: {} for t in COMPARED_TOPICS}  # topic -> tick -> msg
         self.phases: dict[int, str] = {}  # tick -> phase
         self.phase = ""
         self.outcome: dict[str, Any] | None = None
@@ -107,12 +111,10 @@ class Recorder:
             self.by_tick[topic][k] = msg
         elif topic == record.JOINT_STATE:
             self.phases[k] = self.phase
-        self.messages.append((k, topic, msg))
 
     def event(self, log_time_ns: int, t_s: float, kind: str, phase: str, text: str) -> None:
         if kind == record.EVENT_PHASE:
             self.phase = phase
-        self.write(record.EVENTS, log_time_ns, {"t_s": t_s, "kind": kind, "phase": phase, "text": text})
 
     def flush(self) -> None:
         pass
@@ -350,7 +352,42 @@ def _show(v: Any) -> str:
     return repr(float(v)) if _is_number(v) else repr(v)
 
 
-@dataclass
-class ReplaySummary:
-    reports: list[ReplayReport] = field(default_factory=list)
-    refused: list[LogRefused] = field(default_factory=list)
+# Many logs -------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Refused:
+    """A log `replay_logs` could not replay, and why (picklable, unlike the exception)."""
+
+    path: Path
+    reason: str
+
+
+def replay_to(
+    path: Path, tolerance_rad_s: float, overrides: tuple[str, ...], out_dir: Path | None
+) -> ReplayReport | Refused:
+    """One log replayed, its files written to `out_dir` when given; the report without the messages (light)."""
+    try:
+        report = replay_log(path, tolerance_rad_s=tolerance_rad_s, overrides=overrides)
+    except LogRefused as exc:
+        return Refused(exc.path, exc.reason)
+    if out_dir is not None:
+        from runner.replay_files import write_outputs
+
+        report.written = write_outputs(report, out_dir)
+    report.recorder = report.recorded = None
+    return report
+
+
+def replay_logs(
+    paths: list[Path], *, tolerance_rad_s: float = DEFAULT_TOLERANCE_RAD_S, overrides: tuple[str, ...] = (),
+    out_dir: Path | None = None, jobs: int = 1,
+) -> Iterator[ReplayReport | Refused]:  # fmt: skip
+    """`replay_to` for each path, `jobs` at a time in worker processes (1: in this one); in the order given."""
+    args = [(Path(p), tolerance_rad_s, tuple(overrides), out_dir) for p in paths]
+    if jobs <= 1 or len(args) <= 1:
+        for a in args:
+            yield replay_to(*a)
+        return
+    with ProcessPoolExecutor(max_workers=min(jobs, len(args)), mp_context=mp.get_context()) as pool:
+        yield from pool.map(replay_to, *zip(*args, strict=True))

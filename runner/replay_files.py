@@ -86,13 +86,10 @@ def write_mcap(report: ReplayReport, path: Path) -> Path:
                                                             schema, {"replay_mode": report.mode})  # fmt: skip
             for m in rec.messages:
                 w.add_message(channel_ids[m.channel_id], m.log_time_ns, bytes(m.data), m.log_time_ns, m.sequence)
-            sequence = dict.fromkeys(replay_channels, 0)
-            for k, topic, msg in recorder.messages:
-                if topic not in replay_channels or k not in tick_time:
-                    continue
-                sequence[topic] += 1
-                t_ns = tick_time[k]
-                w.add_message(replay_channels[topic], t_ns, orjson.dumps(msg, option=_OPTIONS), t_ns, sequence[topic])
+            for topic, by_tick in recorder.by_tick.items():
+                for seq, (k, msg) in enumerate(sorted(by_tick.items()), start=1):
+                    t_ns = tick_time[k]
+                    w.add_message(replay_channels[topic], t_ns, orjson.dumps(msg, option=_OPTIONS), t_ns, seq)
             for name, meta in rec.metadata.items():
                 w.add_metadata(name, meta)
             w.add_metadata(record.META_REPLAY, replay_metadata(report))

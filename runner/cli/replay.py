@@ -12,6 +12,7 @@ Exit codes: 0 every log replayed (and, without --set, matched); 1 a log differs;
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import typer
@@ -39,12 +40,13 @@ def replay(
         None, "--out", "-o", metavar="DIR",
         help="Write <log>.replay.mcap (the log with the recomputed messages under /replay/…) and <log>.replay.png.",
     ),
+    jobs: int = typer.Option(0, "--jobs", min=0, help="Logs replayed in parallel (0 = one per core, ≤ 2)."),
 ) -> None:  # fmt: skip
     """Replay trial logs: recompute every tick's joint command with today's code and compare it with the log's."""
     from analysis.load import find_logs
-    from runner.log.tape import LogRefused, log_stem
-    from runner.replay import ReplayReport, replay_log
-    from runner.replay_files import output_paths, write_outputs
+    from runner.log.tape import log_stem
+    from runner.replay import Refused, ReplayReport, replay_logs
+    from runner.replay_files import output_paths
 
     console, err = ui.console, ui.err_console
     if not (math.isfinite(tolerance) and tolerance >= 0):
@@ -74,19 +76,17 @@ def replay(
     console.print(f"valve replay: {heading}", highlight=False, soft_wrap=True)
     reports: list[ReplayReport] = []
     refused = len(skipped)
-    for f in files:
-        err.print(f"[dim]… {escape(str(f))}[/]", highlight=False)
-        try:
-            report = replay_log(f, tolerance_rad_s=tolerance, overrides=tuple(overrides))
-        except LogRefused as exc:
-            ui.error(f"{exc.path}: cannot replay: {exc.reason}")
+    jobs = jobs or max(1, min(2, os.cpu_count() or 1))
+    results = replay_logs(files, tolerance_rad_s=tolerance, overrides=tuple(overrides), out_dir=out, jobs=jobs)
+    for f, got in zip(files, results, strict=True):
+        if isinstance(got, Refused):
+            ui.error(f"{got.path}: cannot replay: {got.reason}")
             refused += 1
             continue
-        reports.append(report)
-        if out is not None:
-            written = write_outputs(report, out)
-            err.print(f"[dim]→ {escape(', '.join(str(p) for p in written))}[/]", highlight=False)
-        report.recorder = report.recorded = None  # the messages are written: let them go
+        reports.append(got)
+        err.print(f"[dim]… {escape(str(f))}: {got.ticks_compared} ticks in {got.wall_s:.1f} s"
+                  + (f" → {escape(', '.join(str(p) for p in got.written))}" if got.written else "") + "[/]",
+                  highlight=False)  # fmt: skip
     if reports:
         console.print(_table(reports, what_if))
         for r in reports:

@@ -127,9 +127,9 @@ class RecordedTrial:
         except json.JSONDecodeError as exc:
             raise self.refuse(f'the "{record.META_PROTOCOL}" record is not valid JSON ({exc})') from None
         try:
-            protocol = protocol_from_dict(data, source=f"{self.path} (protocol)", overrides=overrides)
-        except ProtocolError as exc:
-            raise self.refuse(str(exc).removeprefix(f"{self.path}: ")) from None
+            protocol = protocol_from_dict(data, source="its protocol", overrides=overrides)
+        except ProtocolError as exc:  # a bad --set, or a protocol this release no longer accepts
+            raise self.refuse(str(exc)) from None
         tid = self.trial_meta.get("trial_id", "")
         trial = next((t for t in protocol.trials() if t.trial_id == tid), None)
         if trial is None:
