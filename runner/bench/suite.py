@@ -16,6 +16,9 @@ Figures and targets (`TARGETS`):
 - netft_7khz_lost: records lost by the reader at 7 kHz (runner.bench.netft, when it is there);
 - dryrun_speed_factor: simulated seconds per wall second of `valve run protocols/paper-hardware.toml
   --sim` in a child process (the 18-trial grid, two trial processes, every log written);
+- replay_speed_factor: simulated seconds per wall second of `valve replay` over the dry run's logs (the 18 of
+  the grid; --quick: a third of them) in a child process, as many logs at a time as the dry run runs trials;
+  a log that does not replay exactly fails the bench. Beside it, replay_vs_dryrun_ratio: its factor over the dry run's;
 - mcap_write_msgs_per_s: the dry run's own messages, written again by `runner.log.writer.TrialLog`;
 - analysis_msgs_per_s: `analysis.load.load_logs` over the dry run's logs, messages per second.
 Peers, each skipped (and said so) when its package is not installed: Pinocchio (`pin`) for the
@@ -52,6 +55,7 @@ TARGETS: dict[str, tuple[str, float]] = {
     "loop_1khz_period_error_p99_frac": ("<=", 0.20),
     "netft_7khz_lost": ("<=", 0.0),
     "dryrun_speed_factor": (">=", 300.0),
+    "replay_speed_factor": (">=", 1.0),  # replaying the trials takes less time than running them did
     "mcap_write_msgs_per_s": (">=", 100_000.0),
     "analysis_msgs_per_s": (">=", 200_000.0),
 }
@@ -70,6 +74,7 @@ REQUIRED_KEYS: tuple[str, ...] = (
     "loop_1khz_default_sched_loaded_period_error_p99_frac",
     "netft_7khz_lost",
     "dryrun_speed_factor", "dryrun_speed_factor_p99", "dryrun_wall_s", "dryrun_sim_s",
+    "replay_speed_factor", "replay_speed_factor_p99", "replay_wall_s", "replay_vs_dryrun_ratio",
     "mcap_write_msgs_per_s", "mcap_write_msgs_per_s_p99",
     "mcap_library_write_msgs_per_s", "mcap_write_speedup_vs_library",
     "mcap_process_caller_msgs_per_s",
@@ -325,6 +330,35 @@ def bench_dryrun(reps: int, work: Path, progress: Progress | None = None) -> tup
         "dryrun_cpu_bound_speed_factor": sim_s / (percentile(cpus, 50.0) / 2.0),
     })  # fmt: skip
     return out, session
+
+
+def bench_replay(logs: list[Path], reps: int, progress: Progress | None = None) -> dict[str, float]:
+    """`valve replay LOGS` in a child process, `reps` times: the logs' simulated seconds per wall second."""
+    from runner.log.tape import read_trial_log
+
+    sim_s = 0.0
+    for path in logs:  # the span of each trial's ticks on its clock: what a replay covers
+        ticks = read_trial_log(path).ticks
+        sim_s += (ticks[-1].log_time_ns - ticks[0].log_time_ns) * 1e-9 if ticks else 0.0
+    factors, walls = [], []
+    for rep in range(reps):
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-c", "from runner.cli import main; main()", "replay", *map(str, logs)],
+            cwd=ROOT, capture_output=True, text=True, timeout=900, env=_child_env(),
+        )  # fmt: skip
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            tail = proc.stdout[-2000:] or proc.stderr[-2000:]
+            raise RuntimeError(f"the replay of the dry run's logs failed (exit {proc.returncode}): {tail}")
+        factors.append(sim_s / wall)
+        walls.append(wall)
+        if progress is not None:
+            progress(f"replay {rep + 1}/{reps}: {len(logs)} logs, {sim_s:.0f} s simulated in {wall:.2f} s "
+                     f"({sim_s / wall:.0f}×)")  # fmt: skip
+    out = _spread("replay_speed_factor", factors, higher_is_better=True)
+    out.update({"replay_wall_s": percentile(walls, 50.0), "replay_sim_s": sim_s, "replay_logs": len(logs)})
+    return out
 
 
 def _child_env() -> dict[str, str]:
@@ -749,6 +783,9 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
         figures, session = bench_dryrun(1 if quick else 3, work, say)
         out.update(figures)
         logs = sorted(session.glob("*.mcap"))
+        say("replay of the dry run's logs (valve replay)")
+        out.update(bench_replay(logs[:6] if quick else logs, 1 if quick else 3, say))
+        out["replay_vs_dryrun_ratio"] = out["replay_speed_factor"] / out["dryrun_speed_factor"]
         say("MCAP writing")
         messages = _log_messages(logs[len(logs) // 2])
         out.update(bench_mcap_write(messages, 3 if quick else 7, work))

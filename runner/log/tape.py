@@ -141,17 +141,18 @@ class RecordedTrial:
         """The replay drivers' inputs, and notes on what was derived rather than read. Raises LogRefused."""
         notes: list[str] = []
         ticks = self.ticks
-        if not ticks:
+        if not ticks and self.setup is None:  # (a trial that ended in planning has its start in /trial/setup)
             raise self.refuse(f"no tick to replay: {record.JOINT_STATE} holds no message")
-        if not self.pre_wrenches and not any(t.wrenches for t in ticks):
+        if ticks and not self.pre_wrenches and not any(t.wrenches for t in ticks):
             raise self.refuse(f"{record.FT_WRENCH} holds no sample: the torques the controller read are not in it")
         for t in ticks[:-1]:
             if not t.complete:
                 raise self.refuse(f"tick {t.index} has no {record.LOOP_TIMING} message: its clock is not in the log")
         origin = self._clock_origin(notes)
-        lt0 = ticks[0].outputs.get(record.LOOP_TIMING)
-        t0 = ticks[0].log_time_ns - origin
-        start_ns = t0 - (_ns(lt0["t_s"]) if lt0 is not None else 0)
+        start_ns = 0
+        if ticks:
+            lt0 = ticks[0].outputs.get(record.LOOP_TIMING)
+            start_ns = ticks[0].log_time_ns - origin - (_ns(lt0["t_s"]) if lt0 is not None else 0)
         tape_ticks = []
         for t in ticks:
             t_ns = t.log_time_ns - origin
@@ -203,7 +204,7 @@ class RecordedTrial:
             if isinstance(t_s, int | float):
                 return log_time - _ns(t_s)
         notes.append("no /events message: the samples' and states' stamps are taken relative to the first tick")
-        return self.ticks[0].log_time_ns
+        return self.ticks[0].log_time_ns if self.ticks else 0
 
     def _simulated(self, notes: list[str]) -> bool:
         if self.setup is not None:
@@ -238,15 +239,14 @@ class RecordedTrial:
 
     def _end(self, notes: list[str]) -> replay.TapeEnd:
         outcome = self.outcome
-        last = self.ticks[-1]
         if self.truncated or outcome is None or "recovered_from" in outcome:
             notes.append(f"truncated ({self.truncation_reason or 'no outcome record'}): replayed up to its last "
-                         f"complete tick, {last.index}")  # fmt: skip
+                         f"complete tick, {len(self.ticks) - 1}")  # fmt: skip
             return replay.TapeEnd()
         status, reason = outcome.get("status", ""), outcome.get("reason", "")
         if status == "failed":
             return replay.TapeEnd(replay.END_FAILED, reason)
-        if status != "aborted" or last.complete:
+        if status != "aborted" or not self.ticks or self.ticks[-1].complete:
             return replay.TapeEnd()
         interrupted = outcome.get(record.OUTCOME_INTERRUPTED)
         if interrupted is None:  # 1.0: the stop request's reason is the session's wording
