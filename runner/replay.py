@@ -138,6 +138,10 @@ def replay_log(
     wall0 = time.perf_counter()
     rec = read_trial_log(path)
     protocol, trial = rec.protocol(tuple(overrides))
+    logged_rate = rec.protocol()[0].controller.rate_hz
+    if protocol.controller.rate_hz != logged_rate:
+        raise rec.refuse(f"controller.rate_hz {protocol.controller.rate_hz}: the measurements were taken at "
+                         f"{logged_rate} Hz, and a replay keeps the log's ticks")  # fmt: skip
     tape, notes = rec.tape()
     t_valve, mount = _valve_and_mount(rec, protocol, trial, notes)
     devices = replay_devices(tape)
@@ -218,10 +222,7 @@ def _compare(rec: RecordedTrial, recorder: Recorder, served: int, tol: float, mo
     commands = 0
 
     def at(k: int, topic: str, field_: str, logged: Any, replayed: Any) -> Difference:
-        t = ticks[k]
-        lt = t.outputs.get(record.LOOP_TIMING) or recorder.by_tick[record.LOOP_TIMING].get(k) or {}
-        t_s = lt.get("t_s", float("nan"))
-        return Difference(k, float(t_s), t.phase, topic, field_, logged, replayed)
+        return Difference(k, _tick_t_s(rec, k), ticks[k].phase, topic, field_, logged, replayed)
 
     compared = min(served, len(ticks))
     for topic in COMPARED_TOPICS:
@@ -258,6 +259,19 @@ def _compare(rec: RecordedTrial, recorder: Recorder, served: int, tol: float, mo
     )  # fmt: skip
 
 
+def _tick_t_s(rec: RecordedTrial, k: int) -> float:
+    """Tick k's t_s on the loop's clock (from its log time where its /loop/timing is missing)."""
+    ticks = rec.ticks
+    if not 0 <= k < len(ticks):
+        return float("nan")
+    lt = ticks[k].outputs.get(record.LOOP_TIMING)
+    if lt is not None:
+        return float(lt["t_s"])
+    lt0 = ticks[0].outputs.get(record.LOOP_TIMING)
+    t0 = float(lt0["t_s"]) if lt0 is not None else 0.0
+    return t0 + (ticks[k].log_time_ns - ticks[0].log_time_ns) * 1e-9
+
+
 def _ended(recorder: Recorder, ending: str) -> str:
     return f" (the replay's trial ended: {ending})" if ending else ""
 
@@ -274,10 +288,9 @@ def _ending_difference(rec: RecordedTrial, recorder: Recorder, ending: str, comp
     if got.get("status") == status and got.get("reason", "") == reason:
         return None
     k = max(compared - 1, 0)
-    t = rec.ticks[k] if rec.ticks else None
+    phase = rec.ticks[k].phase if rec.ticks else ""
     logged = status + (f": {reason}" if reason else "")
-    return Difference(k, float("nan"), t.phase if t else "", "outcome", "status",
-                      logged, ending or str(got.get("status")))  # fmt: skip
+    return Difference(k, _tick_t_s(rec, k), phase, "outcome", "status", logged, ending or str(got.get("status")))
 
 
 def _first_field_difference(
@@ -304,9 +317,10 @@ def _first_field_difference(
             continue
         a = _numbers([logged[k][name] for k in present])
         b = _numbers([replayed[k].get(name) for k in present])
-        if a.shape != b.shape:
+        if a.shape != b.shape:  # a field of another length (a changed record format)
             k = present[0]
-            best = min(best or (k, order, name, None, None), (k, order, name, "a value", "another shape"))
+            if best is None or (k, order) < best[:2]:
+                best = (k, order, name, f"shape {a.shape[1:]}", f"shape {b.shape[1:]}")
             continue
         gap = np.abs(a - b)
         gap[np.isnan(a) & np.isnan(b)] = 0.0  # NaN on both sides (null in the JSON) is the same value

@@ -78,15 +78,19 @@ def replay(
     refused = len(skipped)
     jobs = jobs or max(1, min(2, os.cpu_count() or 1))
     results = replay_logs(files, tolerance_rad_s=tolerance, overrides=tuple(overrides), out_dir=out, jobs=jobs)
-    for f, got in zip(files, results, strict=True):
-        if isinstance(got, Refused):
-            ui.error(f"{got.path}: cannot replay: {got.reason}")
-            refused += 1
-            continue
-        reports.append(got)
-        err.print(f"[dim]… {escape(str(f))}: {got.ticks_compared} ticks in {got.wall_s:.1f} s"
-                  + (f" → {escape(', '.join(str(p) for p in got.written))}" if got.written else "") + "[/]",
-                  highlight=False)  # fmt: skip
+    try:
+        for f, got in zip(files, results, strict=True):
+            if isinstance(got, Refused):
+                ui.error(f"{got.path}: cannot replay: {got.reason}")
+                refused += 1
+                continue
+            reports.append(got)
+            err.print(f"[dim]… {escape(str(f))}: {got.ticks_compared} ticks in {got.wall_s:.1f} s"
+                      + (f" → {escape(', '.join(str(p) for p in got.written))}" if got.written else "") + "[/]",
+                      highlight=False)  # fmt: skip
+    except KeyboardInterrupt:
+        ui.error(f"interrupted after {len(reports) + refused - len(skipped)} of {len(files)} log(s)")
+        raise typer.Exit(130) from None
     if reports:
         console.print(_table(reports, what_if))
         for r in reports:
@@ -114,13 +118,13 @@ def _table(reports, what_if: bool) -> Table:
         gap = f"{r.max_command_diff_rad_s:.3g}"
         result = ("[yellow]what-if[/]" if what_if else "[red]DIFFERS[/]" if r.differs else "[green]same[/]")
         ended = r.logged_ending.split(":")[0]
-        t.add_row(escape(r.path.name), of, gap, escape(ended), result)
+        t.add_row(escape(str(r.path)), of, gap, escape(ended), result)
     return t
 
 
 def _details(r, what_if: bool) -> None:
     console = ui.console
-    name = escape(r.path.name)
+    name = escape(str(r.path))
     d = r.first_difference
     if d is not None:
         label = "first change" if what_if else "[red]first difference[/]"
