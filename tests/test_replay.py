@@ -299,6 +299,9 @@ def test_a_truncated_log_replays_up_to_its_last_complete_tick(tmp_path: Path) ->
     report = replay_log(part)
     assert report.first_difference is None and report.ticks_compared == len(cut.ticks)
     assert report.replay_ending.startswith("end of the recorded inputs")
+    assert valve("recover", part).exit_code == 0  # `valve recover`'s salvage replays as the .part does
+    recovered = replay_log(tmp_path / "cut.recovered.mcap")
+    assert recovered.first_difference is None and recovered.ticks_compared == len(cut.ticks)
 
 
 def test_a_log_cut_inside_a_tick_leaves_that_tick_out(tmp_path: Path) -> None:
@@ -365,6 +368,8 @@ def test_bad_arguments_are_refused_before_anything_is_replayed(tmp_path: Path) -
     assert res.exit_code == 2 and "dotted.key=value" in res.output
     res = valve("replay", path, "--tolerance", "-1")
     assert res.exit_code == 2 and "--tolerance" in res.output
+    res = valve("replay", path, "--set", "controller.rate_hz=50")  # the measurements' ticks are the log's
+    assert res.exit_code == 2 and "measurements were taken at 100 Hz" in " ".join(res.output.split())
 
 
 # what-ifs ---------------------------------------------------------------------------------------------
