@@ -27,6 +27,7 @@ from drivers.kortex import (
     KortexApiMissingError,
     KortexArm,
     KortexConfig,
+    KortexConnectionError,
     KortexCredentials,
     KortexCredentialsError,
     KortexError,
@@ -34,10 +35,12 @@ from drivers.kortex import (
     KortexLimitError,
     KortexLinkError,
     KortexNotReadyError,
+    KortexRpcError,
     KortexWatchdogError,
     next_frame_id,
     wrap_to_pi,
 )
+from tests.loopback import closed_port, mute_port, unanswered_port
 
 FAKES = Path(__file__).parent / "fakes"
 REPO = Path(__file__).resolve().parents[1]
@@ -85,7 +88,8 @@ def speeds_sent(robot) -> list[list[float]]:
 
 
 def frames(robot) -> list:
-    return [c.msg for c in robot.calls_named("Refresh")]
+    """The low-level frames the arm took (not the ones refused once it had left low-level servoing)."""
+    return [c.msg for c in robot.calls_named("Refresh") if not c.error]
 
 
 def frame_positions(frame) -> list[float]:
@@ -93,7 +97,9 @@ def frame_positions(frame) -> list[float]:
 
 
 def assert_stopped_and_released(robot, start: int = 0) -> None:
-    """Stop() then SINGLE_LEVEL_SERVOING then CloseSession then disconnect, per channel, and nothing after."""
+    """Stop() then SINGLE_LEVEL_SERVOING then CloseSession then disconnect, per channel, and nothing after.
+
+    Motion is what the arm took: a frame sent while the base was taking the arm back is refused, not motion."""
     calls = robot.calls[start:]
     names = [c.name for c in calls]
     stops = [i for i, n in enumerate(names) if n == "Stop"]
@@ -106,7 +112,8 @@ def assert_stopped_and_released(robot, start: int = 0) -> None:
     motion = [
         i
         for i, c in enumerate(calls)
-        if c.name in moving or (c.name == "SendJointSpeedsCommand" and any(v.value for v in c.msg.joint_speeds))
+        if not c.error
+        and (c.name in moving or (c.name == "SendJointSpeedsCommand" and any(v.value for v in c.msg.joint_speeds)))
     ]
     assert motion and motion[-1] < stops[-1] < singles[-1] < min(closes.values()), names
     for channel in ("tcp", "udp"):
@@ -285,18 +292,67 @@ def test_watchdog_leaves_a_still_arm_alone(gen3):
         arm.send_joint_velocities([0.05, 0, 0, 0, 0, 0, 0])  # and commanding again just works
 
 
-def test_low_level_watchdog_holds_position_and_stops(gen3):
+def test_low_level_watchdog_holds_with_frames_while_the_base_takes_the_arm_back(gen3):
+    """No blocking call on the 1 kHz thread: while the hand-over's Base calls hang, frames keep going out and
+    hold the setpoint; then the arm is in single-level servoing and Stop() was sent, none of it from that thread."""
     with make("low_level", watchdog_s=0.05) as arm:
         arm.send_joint_velocities([0, 0, 0, 0, 0, 0, CAP])
-        assert arm.watchdog_tripped.wait(WAIT_S)
-        assert gen3.wait_for("Stop", count=2, timeout=WAIT_S)
-        held = len(frames(gen3))
         ticks(gen3, "Refresh", 5)
-        after = frames(gen3)[held:]
+        stuck = threading.Event()
+        gen3.gates.update(SetServoingMode=stuck, Stop=stuck)  # the next servoing-mode change or Stop() hangs
+        try:
+            assert arm.watchdog_tripped.wait(WAIT_S)  # the control loop went silent
+            with gen3.changed:
+                assert gen3.changed.wait_for(lambda: gen3.arrived, WAIT_S)  # a Base call is stuck on its way
+            before = len(frames(gen3))
+            ticks(gen3, "Refresh", 20)  # and the frames keep coming meanwhile
+            held = frames(gen3)[before:]
+        finally:
+            gen3.gates.clear()
+            stuck.set()
+        assert gen3.wait_for("Stop", count=2, timeout=WAIT_S)
         with pytest.raises(KortexWatchdogError):
             arm.send_joint_positions(arm.read_state().q_rad)
-    assert all(frame_positions(f) == frame_positions(after[0]) for f in after)
-    assert frame_positions(after[0])[6] != frame_positions(frames(gen3)[0])[6]  # it had moved before the trip
+        calls = list(gen3.calls)
+    assert all(frame_positions(f) == frame_positions(held[0]) for f in held)
+    assert frame_positions(held[0])[6] != frame_positions(frames(gen3)[0])[6]  # it had moved before the trip
+    assert not [c.name for c in calls if c.channel == "tcp" and c.thread == "kortex-cyclic"]
+    first_frame = next(i for i, c in enumerate(calls) if c.name == "Refresh")
+    single = next(i for i, c in enumerate(calls[first_frame:], first_frame)
+                  if c.name == "SetServoingMode" and c.msg.servoing_mode == SINGLE)  # fmt: skip
+    stop = next(i for i, c in enumerate(calls) if c.name == "Stop" and i > single)
+    taken = [i for i, c in enumerate(calls) if c.name == "Refresh" and not c.error]
+    assert taken[-1] < single < stop  # frames until the base has the arm, then Stop()
+    assert gen3.rejected_frames == []
+
+
+def test_low_level_fault_hands_over_without_a_base_call_on_the_cyclic_thread(gen3):
+    with make("low_level") as arm:
+        ticks(gen3, "Refresh", 3)
+        gen3.inject_fault(joint=5)
+        with gen3.changed:
+            assert gen3.changed.wait_for(lambda: gen3.servoing_mode == SINGLE, WAIT_S)
+        assert gen3.wait_for("Stop", count=2, timeout=WAIT_S)
+        with pytest.raises(KortexFaultError):
+            arm.send_joint_velocities(np.zeros(7))
+    assert not [c.name for c in gen3.calls if c.channel == "tcp" and c.thread == "kortex-cyclic"]
+
+
+def test_stop_in_low_level_holds_and_does_not_raise(gen3):
+    """In low-level servoing the frames hold the arm: stop() holds the setpoint, and the base's refusal of a
+    Stop() it has nothing to stop for (ROBOT_NOT_MOVING) is not an error."""
+    with make("low_level") as arm:
+        arm.send_joint_velocities([0, 0, 0, 0, 0, 0, CAP])
+        ticks(gen3, "Refresh", 10)
+        arm.stop()
+        arm.stop()
+        before = len(frames(gen3))
+        ticks(gen3, "Refresh", 10)
+        after = frames(gen3)[before:]
+        assert all(frame_positions(f) == frame_positions(after[0]) for f in after)
+        arm.send_joint_velocities([0, 0, 0, 0, 0, 0, -CAP])  # still streaming: nothing latched
+        assert arm.error is None and not arm.watchdog_tripped.is_set()
+    arm.stop()  # closed: nothing to do
 
 
 # ---- low-level servoing --------------------------------------------------------------------------------------
@@ -306,14 +362,14 @@ def test_low_level_first_frame_is_the_measurement_and_ids_increment_mod_65536(ge
     gen3.q_deg = [10.5, 20.25, 359.5, 230.0, -1.0, 55.0, 90.0]
     measured = gen3.reported_positions_deg()
     arm = make("low_level")
-    arm._frame_id = 65533  # start near the wrap, to see it; the driver counts on from here
+    arm._ll.frame_id = 65533  # the last id sent, near the wrap to see it; the driver counts on from here
     with arm:
         ticks(gen3, "Refresh", 6)
     sent = frames(gen3)
     first = sent[0]
     assert frame_positions(first) == [double.BaseCyclic_pb2.ActuatorCommand(position=p).position for p in measured]
     assert [a.flags for a in first.actuators] == [1] * 7
-    assert [f.frame_id for f in sent[:5]] == [65533, 65534, 65535, 0, 1]
+    assert [f.frame_id for f in sent[:5]] == [65534, 65535, 0, 1, 2]  # incremented before every send
     for prev, cur in itertools.pairwise(sent):
         assert cur.frame_id == next_frame_id(prev.frame_id)
     assert all(a.command_id == f.frame_id for f in sent for a in f.actuators)
@@ -379,15 +435,6 @@ def test_fault_during_run_latches_until_the_operator_clears_it(gen3):
         assert status.ready and arm.error is None
         arm.send_joint_velocities([0.05, 0, 0, 0, 0, 0, 0])
     assert gen3.names().count("ClearFaults") == 1
-
-
-def test_low_level_fault_hands_the_arm_back_to_single_level(gen3):
-    with make("low_level") as arm:
-        gen3.inject_fault(joint=5)
-        with gen3.changed:
-            assert gen3.changed.wait_for(lambda: gen3.servoing_mode == SINGLE, WAIT_S)
-        with pytest.raises(KortexFaultError):
-            arm.send_joint_velocities(np.zeros(7))
 
 
 def test_lost_feedback_stops_the_arm(gen3):
@@ -614,3 +661,350 @@ def test_commands_need_start(gen3):
             arm.send_joint_positions(np.zeros(7))
     finally:
         arm.close()
+
+
+# ---- what a real arm on a real network does (issue 18) -------------------------------------------------------
+
+
+def test_the_double_uses_kinovas_codes_and_builds_kserverexception_from_a_frame(double):
+    """The numbers in Kinova's API reference (enums/Api/*ErrorCodes.md, enums/Common/NotificationType.md)."""
+    errors = importlib.import_module("kortex_api.autogen.messages.Errors_pb2")
+    assert (errors.ERROR_DEVICE, errors.ERROR_PROTOCOL_CLIENT) == (3, 2)
+    assert errors.SubErrorCodes.Value("WRONG_SERVOING_MODE") == 75  # a sub-code, not an error code
+    assert errors.SubErrorCodes.Value("ROBOT_IN_FAULT") == 22
+    assert errors.SubErrorCodes.Value("ROBOT_NOT_MOVING") == 19
+    with pytest.raises(ValueError):
+        errors.ErrorCodes.Name(75)
+    common = double.Common_pb2
+    assert (common.NOTIFICATION_TYPE_THRESHOLD, common.NOTIFICATION_TYPE_FIX_RATE, common.NOTIFICATION_TYPE_EVENT) == (
+        1, 2, 3)  # fmt: skip
+    exc = double.server_error(errors.WRONG_SERVOING_MODE, "Refresh needs LOW_LEVEL_SERVOING")
+    assert hasattr(exc, "frame") and (exc.get_error_code(), exc.get_error_sub_code()) == (3, 75)
+    text = "Server error name=ERROR_DEVICE, sub name=WRONG_SERVOING_MODE => Refresh needs LOW_LEVEL_SERVOING \n"
+    assert str(exc) == text  # the wheel's format
+    kce = importlib.import_module("kortex_api.Exceptions.KClientException").KClientException
+    client = kce(errors.UNSUPPORTED_NETWORK_TYPE, "udp port")  # (sub_code, description), as the wheel's
+    assert not hasattr(client, "get_error_code") and client.error.error_code == errors.ERROR_PROTOCOL_CLIENT
+
+
+@pytest.mark.parametrize(
+    ("failure", "expected"),
+    [
+        ("server", r"GetArmState failed: ERROR_DEVICE/WRONG_SERVOING_MODE \(3/75\): GetArmState refused"),
+        ("timeout", r"GetArmState failed: no answer within 2 s"),
+        ("client", r"GetArmState failed: ERROR_PROTOCOL_CLIENT/UNIMPLEMENTED \(2/2\): Activation Status set to False"),
+    ],
+)
+def test_api_errors_become_one_message_naming_host_call_and_codes(gen3, double, failure, expected):
+    arm = make()
+    arm.connect()
+    try:
+        if failure == "server":
+            gen3.fail_next["GetArmState"] = double.server_error(double.E.WRONG_SERVOING_MODE, "GetArmState refused")
+        elif failure == "timeout":
+            gen3.fail_next["GetArmState"] = TimeoutError()
+        else:
+            arm._link._channels[0].router.SetActivationStatus(False)  # the TCP router, as after a teardown
+        with pytest.raises(KortexRpcError, match=expected) as info:
+            arm.status()
+    finally:
+        arm.close()
+    assert str(info.value).startswith("the Gen3 at 127.0.0.1: ")
+    if failure == "server":
+        assert (info.value.code, info.value.sub_code) == (3, 75) and info.value.refused
+    assert info.value.timed_out == (failure == "timeout")
+
+
+def _connect_in_thread(arm: KortexArm) -> BaseException | None:
+    """connect(), bounded by WAIT_S here so that a connect without its own timeout fails the test, not hangs it."""
+    outcome: list[BaseException | None] = []
+
+    def run() -> None:
+        try:
+            arm.connect()
+            outcome.append(None)
+        except BaseException as exc:
+            outcome.append(exc)
+
+    helper = threading.Thread(target=run, name="test-connect", daemon=True)
+    helper.start()
+    helper.join(WAIT_S)
+    assert outcome, "connect() did not return: it is not bounded by a timeout"
+    return outcome[0]
+
+
+def test_a_closed_port_is_one_clear_connection_error(capfd):
+    port = closed_port()
+    arm = KortexArm(f"127.0.0.1:{port}", config=KortexConfig(connect_timeout_s=0.5), credentials=CREDS)
+    exc = _connect_in_thread(arm)
+    assert isinstance(exc, KortexConnectionError), exc
+    assert str(exc) == (
+        f"cannot reach the Gen3 at 127.0.0.1:{port}: connection refused on the TCP port (is this the arm's "
+        "address, and has the arm finished booting?)"
+    )
+    assert "[TCPTransport.connect] ERROR" not in capfd.readouterr().err  # the wheel's own line stays in the log
+
+
+def test_an_address_that_never_answers_the_connect_times_out(capfd):
+    with unanswered_port() as port:
+        arm = KortexArm(f"127.0.0.1:{port}", config=KortexConfig(connect_timeout_s=0.3), credentials=CREDS)
+        exc = _connect_in_thread(arm)
+    assert isinstance(exc, KortexConnectionError), exc
+    assert str(exc) == (
+        f"cannot reach the Gen3 at 127.0.0.1:{port}: no answer within 0.3 s (is the arm switched on and cabled "
+        "to this computer?)"
+    )
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_port_that_accepts_but_never_answers_is_named(capfd):
+    with mute_port() as port:  # connects, then says nothing: CreateSession times out
+        arm = KortexArm(f"127.0.0.1:{port}", config=KortexConfig(rpc_timeout_ms=200), credentials=CREDS)
+        exc = _connect_in_thread(arm)
+    assert isinstance(exc, KortexConnectionError), exc
+    assert "CreateSession got no answer within 0.2 s" in str(exc) and f"127.0.0.1:{port}" in str(exc)
+
+
+def test_a_transient_send_error_in_the_speed_thread_is_retried(gen3, double):
+    with make(watchdog_s=0.5) as arm:
+        gen3.fail_next["SendJointSpeedsCommand"] = double.server_error(double.E.METHOD_TIMEOUT, "busy")
+        arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
+        assert gen3.wait_for("SendJointSpeedsCommand", count=2, timeout=WAIT_S)
+        ticks(gen3)
+        assert arm.error is None
+        sent = gen3.calls_named("SendJointSpeedsCommand")
+        assert sent[0].error and not sent[1].error
+        assert speeds_sent(gen3)[1][0] == pytest.approx(math.degrees(0.1), abs=1e-4)  # the same command, again
+        assert gen3.qd_deg_s[0] == pytest.approx(math.degrees(0.1), abs=1e-4)
+        arm.send_joint_velocities([0.05, 0, 0, 0, 0, 0, 0])  # and the trial goes on
+
+
+def test_a_persistent_send_error_ends_the_stream_with_the_arm_stopped(gen3):
+    with make(watchdog_s=0.05) as arm:
+        arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
+        assert gen3.wait_for("SendJointSpeedsCommand", timeout=WAIT_S)
+        stops = len(gen3.calls_named("Stop"))
+        gen3.failing["SendJointSpeedsCommand"] = TimeoutError()
+        deadline = time.monotonic() + WAIT_S
+        while arm.error is None and time.monotonic() < deadline:
+            arm.send_joint_velocities([0.1 + 0.001 * (time.monotonic() % 1), 0, 0, 0, 0, 0, 0])  # a live loop
+            time.sleep(0.01)
+        assert isinstance(arm.error, KortexLinkError), arm.error
+        assert "SendJointSpeedsCommand failed: no answer within 2 s" in str(arm.error)
+        assert gen3.wait_for("Stop", count=stops + 1, timeout=WAIT_S)
+        assert gen3.qd_deg_s == [0.0] * 7  # the zero speeds failed too, the Stop() did not
+        gen3.failing.clear()
+
+
+def test_a_refused_send_ends_the_stream_at_once(gen3, double):
+    with make() as arm:
+        gen3.fail_next["SendJointSpeedsCommand"] = double.server_error(double.E.WRONG_SERVOING_MODE, "other client")
+        arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
+        assert gen3.wait_for("Stop", count=2, timeout=WAIT_S)
+        assert isinstance(arm.error, KortexLinkError) and "WRONG_SERVOING_MODE (3/75)" in str(arm.error)
+        assert len(gen3.calls_named("SendJointSpeedsCommand")) == 2  # the refused one and the zero speeds
+
+
+def test_stop_is_not_held_up_by_a_stuck_base_call(gen3):
+    """A speed command hangs in flight (rpc timeout 10 s): stop() still reaches the arm at once, and if the
+    stuck command lands after it, the stream stops the arm again."""
+    with make(rpc_timeout_ms=10000, watchdog_s=0.5) as arm:
+        stuck = threading.Event()
+        gen3.gates["SendJointSpeedsCommand"] = stuck
+        arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
+        assert gen3.wait_arrived("SendJointSpeedsCommand", timeout=WAIT_S)
+        stopper = threading.Thread(target=arm.stop, name="test-stop")
+        stopper.start()
+        try:
+            assert gen3.wait_for("Stop", count=2, timeout=WAIT_S)  # while the speed command is still stuck
+        finally:
+            gen3.gates.clear()
+            stuck.set()
+            stopper.join(WAIT_S)
+        assert not stopper.is_alive()
+
+        def late() -> int | None:  # the stuck speed command, once the arm has it
+            moving = [i for i, c in enumerate(gen3.calls) if c.name == "SendJointSpeedsCommand"
+                      and any(v.value for v in c.msg.joint_speeds)]  # fmt: skip
+            return moving[-1] if moving else None
+
+        with gen3.changed:
+            assert gen3.changed.wait_for(lambda: late() is not None and "Stop" in gen3.names()[late() :], WAIT_S)
+        names = gen3.names()
+        assert names.index("Stop", late()) > late() and gen3.qd_deg_s == [0.0] * 7  # a late command, stopped again
+
+
+def test_action_preprocess_abort_ends_the_wait(gen3):
+    gen3.action_behavior = "preprocess_abort"  # no ACTION_ABORT follows it
+    arm = make()
+    arm.connect()
+    try:
+        with pytest.raises(
+            KortexActionError, match=r"aborted by the Gen3 at 127\.0\.0\.1 \(ACTION_PREPROCESS_ABORT: CONTROL_JOINT"
+        ):
+            arm.move_to_action("Home", timeout_s=WAIT_S)
+    finally:
+        arm.close()
+    names = gen3.names()
+    assert names.index("ExecuteActionFromReference") < names.index("Unsubscribe")
+
+
+def test_the_first_frame_after_reentering_low_level_is_newer(gen3):
+    """Re-entering low-level servoing (after a gripper command, after a rearm) never repeats a frame id."""
+    with make("low_level", watchdog_s=0.05) as arm:
+        ticks(gen3, "Refresh", 3)
+        last = frames(gen3)[-1].frame_id
+        arm.close_gripper()
+        ticks(gen3, "Refresh", 3)
+        assert frames(gen3)[-1].frame_id != last and gen3.rejected_frames == []
+        arm.send_joint_velocities([0, 0, 0, 0, 0, 0, CAP])
+        assert arm.watchdog_tripped.wait(WAIT_S)
+        assert gen3.wait_for("Stop", count=3, timeout=WAIT_S)
+        arm.rearm()
+        ticks(gen3, "Refresh", 3)
+        arm.send_joint_velocities(np.zeros(7))
+    ids = [c.msg.frame_id for c in gen3.calls_named("Refresh")]  # taken or refused: every frame sent
+    assert all(b == next_frame_id(a) for a, b in itertools.pairwise(ids))  # one counter across three entries
+    assert gen3.rejected_frames == []  # and the actuators never saw an id that was not newer
+
+
+def test_the_session_timeout_callback_means_sixty_seconds_of_silence(gen3, caplog):
+    with make() as arm:
+        arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
+        assert gen3.wait_for("SendJointSpeedsCommand", timeout=WAIT_S)
+        gen3.expire_sessions()  # what kortex_api's session thread does after session_inactivity_timeout
+        assert isinstance(arm.error, KortexLinkError)
+        assert "for 60 s (the session inactivity timeout)" in str(arm.error)
+        assert gen3.wait_for("Stop", count=2, timeout=WAIT_S)  # the stream stopped the arm
+        n = len(gen3.calls)
+        with pytest.raises(KortexLinkError, match="session inactivity timeout"):
+            arm.status()  # at once: the session is gone, no call waits out its timeout
+        assert len(gen3.calls) == n
+
+
+def test_clear_faults_follows_ros2_kortex_and_waits_for_the_base_to_settle(gen3):
+    gen3.settle_reads = 3  # the base reports IN_FAULT for a few reads after ClearFaults returned
+    arm = make()
+    arm.connect()
+    try:
+        gen3.inject_fault(joint=2)
+        status = arm.clear_faults()
+    finally:
+        arm.close()
+    assert status.ready and not status.in_fault
+    names = gen3.names()
+    single = next(i for i, c in enumerate(gen3.calls) if c.name == "SetServoingMode" and c.msg.servoing_mode == SINGLE)
+    assert single < names.index("ApplyEmergencyStop") < names.index("ClearFaults")
+    assert names[names.index("ClearFaults") + 1 :].count("GetArmState") >= 3
+
+
+def test_recover_brings_back_an_arm_left_in_low_level_servoing(gen3, double):
+    gen3.servoing_mode, gen3.arm_state = LOW, double.Common_pb2.ARMSTATE_SERVOING_LOW_LEVEL  # a killed client
+    with pytest.raises(KortexNotReadyError, match=r"valve robot recover --host 127\.0\.0\.1"):
+        make("low_level").start()
+    arm = make()
+    arm.connect()
+    try:
+        report = arm.recover()
+    finally:
+        arm.close()
+    assert report.before.servoing_mode == "LOW_LEVEL_SERVOING" and not report.before.ready
+    assert report.after.servoing_mode == "SINGLE_LEVEL_SERVOING" and report.after.ready
+    assert "ClearFaults" not in gen3.names()  # not in fault: nothing to clear
+    with make("low_level") as again:
+        ticks(gen3, "Refresh", 3)
+        assert again.error is None
+
+
+def test_recover_clears_the_faults_of_an_arm_left_in_fault(gen3):
+    gen3.servoing_mode = LOW
+    gen3.inject_fault(joint=1)
+    gen3.settle_reads = 2
+    arm = make()
+    arm.connect()
+    try:
+        report = arm.recover()
+    finally:
+        arm.close()
+    assert report.before.in_fault and report.after.ready
+    assert report.steps[0] == "SetServoingMode(SINGLE_LEVEL_SERVOING)" and "ClearFaults()" in report.steps
+
+
+@pytest.mark.parametrize("how", ["exception", "ctrl-c"])
+def test_admittance_is_left_on_every_way_out(gen3, double, how):
+    arm = make()
+    arm.connect()
+    try:
+        with pytest.raises(_Boom if how == "exception" else KeyboardInterrupt), arm.admittance("cartesian"):
+            assert gen3.admittance_mode == double.Base_pb2.CARTESIAN
+            raise _Boom if how == "exception" else KeyboardInterrupt
+        assert gen3.admittance_mode == double.Base_pb2.DISABLED
+    finally:
+        arm.close()
+    modes = [c.msg.admittance_mode for c in gen3.calls_named("SetAdmittance")]
+    assert modes == [double.Base_pb2.CARTESIAN, double.Base_pb2.DISABLED]
+
+
+def test_close_leaves_admittance_when_the_block_never_ended(gen3, double):
+    arm = make()
+    arm.connect()
+    block = arm.admittance("joint")
+    block.__enter__()  # as if the process were torn down in the middle of the block
+    assert gen3.admittance_mode == double.Base_pb2.JOINT
+    arm.close()
+    assert gen3.admittance_mode == double.Base_pb2.DISABLED
+    names = gen3.names()
+    assert names.index("SetAdmittance", names.index("SetAdmittance") + 1) < names.index("CloseSession")
+
+
+def test_serial_number(gen3):
+    arm = make()
+    arm.connect()
+    try:
+        assert arm.serial_number() == gen3.serial
+    finally:
+        arm.close()
+
+
+def _fake_wheel(tmp_path: Path, body: str, protobuf: str | None = None) -> Path:
+    """A kortex_api whose import fails as the real one does (with a protobuf dist-info, if given)."""
+    pkg = tmp_path / "kortex_api"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "RouterClient.py").write_text(body)
+    if protobuf:
+        info = tmp_path / f"protobuf-{protobuf}.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: protobuf\nVersion: {protobuf}\n")
+    return tmp_path
+
+
+PROTOBUF4 = (
+    "raise TypeError('Descriptors cannot be created directly.\\nIf this call came from a _pb2.py file, your "
+    "generated code is out of date and must be regenerated with protoc >= 3.19.0.')\n"
+)
+
+
+@pytest.mark.parametrize(
+    ("body", "protobuf", "first_line"),
+    [
+        (PROTOBUF4, "4.25.3", "`kortex_api` does not import with protobuf 4.25.3: its generated code needs "
+                              "protobuf 3.x (Kinova's pin: protobuf==3.20.3) (TypeError: Descriptors cannot be "
+                              "created directly.)"),
+        ("import deprecated\n", None, "`kortex_api` is installed but its dependency `deprecated` is not (Kinova pins "
+                                      "deprecated==1.2.7)."),
+    ],
+)  # fmt: skip
+def test_install_problems_name_the_cause_and_kinovas_pins(tmp_path, body, protobuf, first_line):
+    path = _fake_wheel(tmp_path, body, protobuf)
+    code = (
+        "import sys; sys.modules['deprecated'] = None\n"
+        "from drivers.kortex import KortexApiMissingError, load_kortex_api\n"
+        "try:\n    load_kortex_api()\nexcept KortexApiMissingError as exc:\n    print(exc)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": f"{path}{os.pathsep}{REPO}"}
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60, env=env)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert lines[0] == first_line
+    assert "pip install protobuf==3.20.3 deprecated==1.2.7" in done.stdout and "--no-deps" in done.stdout

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
+from .autogen.messages import Errors_pb2 as ErrorsPb
 from .Exceptions.KClientException import KClientException
 
 
@@ -39,9 +41,15 @@ class RouterClient:
 
     # Not in the real API: how the double's client stubs reach the simulated arm.
     def _fake_rpc(self, name: str, msg: Any, deviceId: int, options: RouterClientSendOptions) -> Any:
-        if not self.m_isActive:
-            raise KClientException(2, 0, "Activation Status set to False")
+        if not self.m_isActive:  # the wheel passes ERROR_PROTOCOL_CLIENT as the sub-code here
+            raise KClientException(ErrorsPb.ERROR_PROTOCOL_CLIENT, "Activation Status set to False")
         robot = self.transport.robot
         if robot is None:
-            raise KClientException(2, 0, "Couldn't send message frame: transport not connected")
+            return self._unanswered(name, options)
         return robot.rpc(self.transport.channel, self.transport.address[1], name, msg, deviceId, options)
+
+    def _unanswered(self, name: str, options: RouterClientSendOptions) -> Any:
+        """What the wheel does when the peer is no arm: send, then wait for an answer that never comes."""
+        self.transport.send(name.encode())  # OSError when the socket is closed or was never connected
+        threading.Event().wait(options.getTimeoutInSecond())
+        raise TimeoutError  # concurrent.futures.TimeoutError, the builtin one since Python 3.11

@@ -3,10 +3,14 @@
 Typed scalar fields (float fields are rounded to float32, as on the wire), nested and repeated message
 fields, enums with Name/Value. An unknown field name raises AttributeError and a wrong type raises
 TypeError, as protobuf does, so a typo or a numpy scalar in the driver fails in tests, not on the arm.
+`SerializeToString` / `ParseFromString` exist so the double can carry an error in a frame's payload, as the
+real router does; their encoding is the double's own (JSON), not protobuf's wire format: nothing outside
+the double reads it.
 """
 
 from __future__ import annotations
 
+import json
 import struct
 from collections.abc import Iterable
 from typing import Any, ClassVar
@@ -22,6 +26,7 @@ INT32 = ("int32", None)
 ENUM = ("enum", None)
 BOOL = ("bool", None)
 STRING = ("string", None)
+BYTES = ("bytes", None)
 
 
 def message(cls: type[Message]) -> tuple[str, type[Message]]:
@@ -56,6 +61,10 @@ def _check(kind: str, value: Any, where: str) -> Any:
         if not isinstance(value, str):
             raise TypeError(f"{value!r} has type {type(value).__name__}, but expected one of: str ({where})")
         return value
+    if kind == "bytes":
+        if not isinstance(value, bytes):
+            raise TypeError(f"{value!r} has type {type(value).__name__}, but expected one of: bytes ({where})")
+        return value
     raise AssertionError(kind)
 
 
@@ -66,7 +75,7 @@ def _default(kind: str, cls: type[Message] | None) -> Any:
     if kind == "repeated":
         assert cls is not None
         return Repeated(cls)
-    return {"float": 0.0, "double": 0.0, "bool": False, "string": ""}.get(kind, 0)
+    return {"float": 0.0, "double": 0.0, "bool": False, "string": "", "bytes": b""}.get(kind, 0)
 
 
 class Message:
@@ -134,6 +143,20 @@ class Message:
                 value = [m._as_dict() for m in value]
             out[name] = value
         return out
+
+    def SerializeToString(self) -> bytes:
+        def plain(value: Any) -> Any:
+            return value.decode("latin-1") if isinstance(value, bytes) else value
+
+        return json.dumps({k: plain(v) for k, v in self._as_dict().items()}).encode()
+
+    def ParseFromString(self, data: bytes) -> None:
+        """Only for flat messages of scalars (the double's Error payload)."""
+        values = json.loads(data.decode())
+        for name, value in values.items():
+            if self._field(name)[0] == "bytes":
+                value = value.encode("latin-1")
+            setattr(self, name, value)
 
     def __eq__(self, other: object) -> bool:
         return type(other) is type(self) and self._as_dict() == other._as_dict()  # type: ignore[attr-defined]

@@ -1,25 +1,41 @@
 """The simulated Gen3 behind the kortex_api double (not part of the real API).
 
-A test registers a `FakeGen3` for 127.0.0.1; the double's transports "connect" to it and its client stubs
-call `FakeGen3.rpc`. It keeps joint positions in degrees (reported in [0, 360), as the arm does),
-integrates commanded joint speeds over host time in single-level servoing, follows position frames in
-low-level servoing (a step larger than `following_error_deg` trips a following-error fault, as on the
-arm), runs stored actions on a thread that fires ACTION_START / ACTION_END (or ACTION_ABORT) to the
-subscribers, faults on an injected fault or when a limited joint passes its hardware limit, and records
-every call, in order, in `calls`. It validates what the driver sends (all seven joint speeds, hardware
-speed limits, frame and command ids, flags) and answers a bad request with a KServerException.
+A test registers a `FakeGen3` for 127.0.0.1; the double's transports "connect" to it (any other address
+or port gets a real socket, see TCPTransport) and its client stubs call `FakeGen3.rpc`. It keeps joint
+positions in degrees (reported in [0, 360), as the arm does), integrates commanded joint speeds over host
+time in single-level servoing, follows position frames in low-level servoing (a step larger than
+`following_error_deg` trips a following-error fault, as on the arm), runs stored actions on a thread that
+fires ACTION_PREPROCESS_START / _END, ACTION_START, then ACTION_END or ACTION_ABORT (or only
+ACTION_PREPROCESS_ABORT) to the subscribers, faults on an injected fault or when a limited joint passes
+its hardware limit, and records every call, in order, in `calls`. It validates what the driver sends
+(all seven joint speeds, hardware speed limits, frame and command ids, flags) and answers a bad request
+with a KServerException built as the wheel builds it (from a frame whose payload is the Error), with
+Kinova's real codes (Errors_pb2): ERROR_DEVICE and a sub-code such as WRONG_SERVOING_MODE (75) or
+ROBOT_IN_FAULT (22).
+
+Where Kinova's documentation does not say what the arm does, the double makes a choice and says so here,
+and docs/kortex.md lists it under what only a real arm can confirm:
+- Base.Stop() in LOW_LEVEL_SERVOING is refused with ROBOT_NOT_MOVING (the base runs no motion of its own
+  there; the sub-code is the one Kinova documents for a refused stop);
+- an actuator drops a frame whose frame_id is not newer than the last one it took, and that memory
+  survives a change of servoing mode within the session;
+- after ClearFaults() the arm may go on reporting ARMSTATE_IN_FAULT for `settle_reads` state reads;
+- SetAdmittance needs single-level servoing and an arm not in fault; `guided_q_deg` stands for the
+  operator's hand while admittance is on.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from .autogen.messages import Base_pb2, BaseCyclic_pb2, Common_pb2, Session_pb2
+from . import BitMaskTools
+from .autogen.messages import Base_pb2, BaseCyclic_pb2, Common_pb2, DeviceConfig_pb2, Errors_pb2, Frame_pb2, Session_pb2
 from .Exceptions.KServerException import KServerException
 
 LOOPBACK = "127.0.0.1"
@@ -31,13 +47,7 @@ RETRACT_DEG = (0.0, 340.0, 180.0, 214.0, 0.0, 310.0, 90.0)
 HW_SPEED_LIMIT_DEG_S = (80.0, 80.0, 80.0, 80.0, 70.0, 70.0, 70.0)
 HW_POSITION_LIMIT_DEG = (None, 128.9, None, 147.8, None, 120.3, None)
 
-# Error codes the double answers with (numbers as in Kinova's Errors.proto where known; text is what matters).
-ERROR_DEVICE = 3
-SUB_METHOD_FAILED = 1
-SUB_INVALID_PARAM = 2
-SUB_WRONG_SERVOING_MODE = 3
-SUB_IN_FAULT = 4
-SUB_SESSION = 5
+E = Errors_pb2  # the sub-codes the double answers with: METHOD_FAILED, INVALID_PARAM, ROBOT_IN_FAULT, ...
 
 _ROBOTS: dict[str, FakeGen3] = {}
 _REGISTRY_LOCK = threading.Lock()
@@ -59,12 +69,20 @@ def unregister(host: str = LOOPBACK) -> None:
         robot.shutdown()
 
 
-def lookup(host: str) -> FakeGen3:
+def lookup(host: str, port: int) -> FakeGen3 | None:
+    """The simulated arm serving host:port, or None (the transport then makes a real connection)."""
     with _REGISTRY_LOCK:
         robot = _ROBOTS.get(host)
-    if robot is None:
-        raise ConnectionRefusedError(f"kortex_api double: no simulated arm at {host!r} (no network is used)")
-    return robot
+    return robot if robot is not None and port in (robot.tcp_port, robot.udp_port) else None
+
+
+def server_error(sub_code: int, text: str, code: int = Errors_pb2.ERROR_DEVICE) -> KServerException:
+    """The KServerException the wheel raises for an error answer: built from the answer's frame."""
+    error = Frame_pb2.Error(error_code=code, error_sub_code=sub_code, error_sub_string=text)
+    frame = Frame_pb2.Frame()
+    frame.header.frame_info = BitMaskTools.changeErrorSubCode(sub_code, BitMaskTools.changeErrorCode(code))
+    frame.payload = error.SerializeToString()
+    return KServerException(frame)
 
 
 def wrap360(deg: float) -> float:
@@ -87,6 +105,8 @@ class Call:
     msg: Any
     t_ns: int
     timeout_ms: float | None = None
+    error: str = ""  # what the arm answered with when it refused or failed the call
+    thread: str = ""  # the name of the client thread that made the call
 
 
 class FakeGen3:
@@ -101,6 +121,8 @@ class FakeGen3:
         q_deg: tuple[float, ...] = HOME_DEG,
     ) -> None:
         self.host = host
+        self.tcp_port, self.udp_port = TCP_PORT, UDP_PORT
+        self.serial = "PID_SIM_000000000001"
         self.username = username
         self.password = password
         self.lock = threading.RLock()
@@ -117,11 +139,19 @@ class FakeGen3:
         self.fault_clearable = True
         self.gripper_position = 0.0
         self.following_error_deg = 2.0  # largest per-frame position step before a following-error fault
-        self.action_behavior = "end"  # "end", "abort" or "hang" (until Stop)
+        self.action_behavior = "end"  # "end", "abort", "preprocess_abort" or "hang" (until Stop)
         self.action_duration_s = 0.02
         self.actions = {"Home": (1001, HOME_DEG), "Retract": (1002, RETRACT_DEG), "Zero": (1003, (0.0,) * 7)}
         self.refresh_timeouts = 0  # the next n Refresh/RefreshFeedback calls time out
         self.fail_next: dict[str, BaseException] = {}  # name -> exception raised once by the next such call
+        self.failing: dict[str, BaseException] = {}  # name -> exception raised by every such call until removed
+        self.gates: dict[str, threading.Event] = {}  # name -> the next such call waits for the event (stuck)
+        self.arrived: list[str] = []  # calls that reached a gate
+        self.settle_reads = 0  # after ClearFaults, this many state reads still report ARMSTATE_IN_FAULT
+        self._settling = 0
+        self.admittance_mode = Base_pb2.DISABLED
+        self.guided_q_deg: tuple[float, ...] | None = None  # where the operator's hand takes the arm in admittance
+        self.session_managers: list[Any] = []
         self.rejected_frames: list[str] = []
         self.sessions: dict[str, bool] = {}
         self.connections: dict[str, int] = {}
@@ -152,6 +182,18 @@ class FakeGen3:
         with self.changed:
             return self.changed.wait_for(lambda: sum(c.name == name for c in self.calls) >= count, timeout)
 
+    def wait_arrived(self, name: str, *, timeout: float = 2.0) -> bool:
+        """Block until a call named `name` waits at its gate (`gates`)."""
+        with self.changed:
+            return self.changed.wait_for(lambda: name in self.arrived, timeout)
+
+    def expire_sessions(self) -> None:
+        """What the wheel's session thread does after session_inactivity_timeout with nothing received."""
+        with self.lock:
+            managers = list(self.session_managers)
+        for manager in managers:
+            manager.m_connectionTimeoutCallback()
+
     def reported_positions_deg(self) -> list[float]:
         with self.lock:
             return [wrap360(q) for q in self.q_deg]
@@ -180,6 +222,7 @@ class FakeGen3:
             self._record("disconnect", channel, None)
             self.connections.pop(channel, None)
             self.sessions.pop(channel, None)
+            self.session_managers = [m for m in self.session_managers if m.router.transport.channel != channel]
 
     # ---- the RPC entry point -------------------------------------------------------------------------
 
@@ -191,32 +234,51 @@ class FakeGen3:
         handler = getattr(self, f"_do_{name}", None)
         if handler is None:
             raise NotImplementedError(f"kortex_api double: {name} is not simulated")
+        with self.lock:
+            gate = self.gates.pop(name, None)
+        if gate is not None:  # a call stuck on its way (outside the lock: the arm answers other calls)
+            with self.changed:
+                self.arrived.append(name)
+                self.changed.notify_all()
+            gate.wait()
         callbacks: list[tuple[Callable[[Any], None], Any]] = []
         with self.changed:
             self._advance_locked()
             self._record(name, channel, msg, options.timeout_ms)
-            if name != "CreateSession" and not self.sessions.get(channel):
-                raise KServerException(ERROR_DEVICE, SUB_SESSION, f"{name}: no session on {channel}")
-            if name in ("Refresh", "RefreshFeedback") and self.refresh_timeouts > 0:
-                self.refresh_timeouts -= 1
-                raise TimeoutError(f"{name} timed out")
-            failure = self.fail_next.pop(name, None)
-            if failure is not None:
-                raise failure
-            result = handler(channel, msg, callbacks)
+            index = len(self.calls) - 1
+            try:
+                result = self._answer_locked(name, channel, msg, handler, callbacks)
+            except BaseException as exc:
+                self.calls[index] = dataclasses.replace(self.calls[index], error=f"{type(exc).__name__}: {exc}")
+                raise
         for callback, notification in callbacks:  # outside the lock, like the API's receive thread
             callback(notification)
         return result
+
+    def _answer_locked(self, name: str, channel: str, msg: Any, handler: Any, callbacks: list) -> Any:
+        if name != "CreateSession" and not self.sessions.get(channel):
+            raise server_error(E.INVALID_SESSION, f"{name}: no session on {channel}")
+        if name in ("Refresh", "RefreshFeedback") and self.refresh_timeouts > 0:
+            self.refresh_timeouts -= 1
+            raise TimeoutError  # the wheel's future.result(timeout) raises it without a message
+        failure = self.fail_next.pop(name, None) or self.failing.get(name)
+        if failure is not None:
+            raise failure
+        return handler(channel, msg, callbacks)
 
     # ---- handlers (called with the lock held) ------------------------------------------------------
 
     def _do_CreateSession(self, channel: str, info: Any, _cb: list) -> None:
         self._expect(info, Session_pb2.CreateSessionInfo, "CreateSession")
-        if info.username != self.username or info.password != self.password:
-            raise KServerException(ERROR_DEVICE, SUB_SESSION, "Session creation failed: bad username or password")
+        if info.username != self.username:
+            raise server_error(E.USER_NOT_FOUND, "Session creation failed: unknown user")
+        if info.password != self.password:
+            raise server_error(E.INVALID_PASSWORD, "Session creation failed: wrong password")
         if not info.session_inactivity_timeout or not info.connection_inactivity_timeout:
-            raise KServerException(ERROR_DEVICE, SUB_INVALID_PARAM, "session timeouts must be set")
+            raise server_error(E.INVALID_PARAM, "session timeouts must be set")
         self.sessions[channel] = True
+        if channel == "udp":
+            self._last_frame_id = None  # a new session: the actuators take any first frame
 
     def _do_CloseSession(self, channel: str, _msg: Any, _cb: list) -> None:
         self.sessions[channel] = False
@@ -225,7 +287,7 @@ class FakeGen3:
         pass
 
     def _do_GetArmState(self, channel: str, _msg: Any, _cb: list) -> Any:
-        return Base_pb2.ArmStateInformation(active_state=self.arm_state)
+        return Base_pb2.ArmStateInformation(active_state=self._reported_state_locked())
 
     def _do_GetActuatorCount(self, channel: str, _msg: Any, _cb: list) -> Any:
         return Base_pb2.ActuatorInformation(count=N_JOINTS)
@@ -237,11 +299,12 @@ class FakeGen3:
         self._expect(info, Base_pb2.ServoingModeInformation, "SetServoingMode")
         mode = info.servoing_mode
         if mode not in (Base_pb2.SINGLE_LEVEL_SERVOING, Base_pb2.LOW_LEVEL_SERVOING):
-            raise KServerException(ERROR_DEVICE, SUB_INVALID_PARAM, f"servoing mode {mode} not supported")
+            raise server_error(E.INVALID_PARAM, f"servoing mode {mode} not supported")
         self._abort_action_locked(cb)
         self.servoing_mode = mode
         self.qd_deg_s = [0.0] * N_JOINTS
-        self._last_frame_id = None
+        if mode == Base_pb2.LOW_LEVEL_SERVOING:
+            self.admittance_mode = Base_pb2.DISABLED
         if self.arm_state != Common_pb2.ARMSTATE_IN_FAULT:
             low = mode == Base_pb2.LOW_LEVEL_SERVOING
             self.arm_state = Common_pb2.ARMSTATE_SERVOING_LOW_LEVEL if low else Common_pb2.ARMSTATE_SERVOING_READY
@@ -251,11 +314,11 @@ class FakeGen3:
         self._require_single_level_ready("SendJointSpeedsCommand")
         ids = sorted(s.joint_identifier for s in speeds.joint_speeds)
         if ids != list(range(N_JOINTS)):
-            raise KServerException(ERROR_DEVICE, SUB_INVALID_PARAM, f"joint identifiers {ids}: send all seven, 0..6")
+            raise server_error(E.INVALID_PARAM, f"joint identifiers {ids}: send all seven, 0..6")
         new = [0.0] * N_JOINTS
         for s in speeds.joint_speeds:
             if abs(s.value) > HW_SPEED_LIMIT_DEG_S[s.joint_identifier]:
-                raise KServerException(ERROR_DEVICE, SUB_INVALID_PARAM, f"joint {s.joint_identifier}: {s.value} deg/s")
+                raise server_error(E.INVALID_PARAM, f"joint {s.joint_identifier}: {s.value} deg/s")
             new[s.joint_identifier] = s.value
         self.qd_deg_s = new
 
@@ -264,26 +327,44 @@ class FakeGen3:
         self._require_single_level_ready("SendGripperCommand")
         fingers = list(command.gripper.finger)
         if command.mode != Base_pb2.GRIPPER_POSITION or len(fingers) != 1 or fingers[0].finger_identifier != 1:
-            raise KServerException(ERROR_DEVICE, SUB_INVALID_PARAM, "expected one finger (id 1) in GRIPPER_POSITION")
+            raise server_error(E.INVALID_PARAM, "expected one finger (id 1) in GRIPPER_POSITION")
         if not 0.0 <= fingers[0].value <= 1.0:
-            raise KServerException(ERROR_DEVICE, SUB_INVALID_PARAM, f"gripper position {fingers[0].value}")
+            raise server_error(E.INVALID_PARAM, f"gripper position {fingers[0].value}")
         self.gripper_position = fingers[0].value
 
     def _do_Stop(self, channel: str, _msg: Any, cb: list) -> None:
+        if self.servoing_mode == Base_pb2.LOW_LEVEL_SERVOING:  # the double's choice: see the module docstring
+            raise server_error(E.ROBOT_NOT_MOVING, "Stop: no base motion in low-level servoing")
         self.qd_deg_s = [0.0] * N_JOINTS
         self._abort_action_locked(cb)
 
     def _do_ApplyEmergencyStop(self, channel: str, _msg: Any, cb: list) -> None:
-        self._do_Stop(channel, None, cb)
+        self.qd_deg_s = [0.0] * N_JOINTS
+        self._abort_action_locked(cb)
         self._fault_locked(None, 0x2)
 
     def _do_ClearFaults(self, channel: str, _msg: Any, _cb: list) -> None:
         if not self.fault_clearable:
-            raise KServerException(ERROR_DEVICE, SUB_METHOD_FAILED, "fault cannot be cleared")
+            raise server_error(E.METHOD_FAILED, "fault cannot be cleared")
         self.base_fault_bank_a = self.base_fault_bank_b = 0
         self.actuator_fault_bank_a = [0] * N_JOINTS
         self.servoing_mode = Base_pb2.SINGLE_LEVEL_SERVOING
-        self.arm_state = Common_pb2.ARMSTATE_SERVOING_READY
+        self._settling = self.settle_reads
+        if not self._settling:
+            self.arm_state = Common_pb2.ARMSTATE_SERVOING_READY
+
+    def _do_SetAdmittance(self, channel: str, admittance: Any, _cb: list) -> None:
+        self._expect(admittance, Base_pb2.Admittance, "SetAdmittance")
+        mode = admittance.admittance_mode
+        if mode not in (Base_pb2.CARTESIAN, Base_pb2.JOINT, Base_pb2.NULL_SPACE, Base_pb2.DISABLED):
+            raise server_error(E.INVALID_PARAM, "Invalid Control Mode")
+        self._require_single_level_ready("SetAdmittance")
+        self.admittance_mode = mode
+        if mode != Base_pb2.DISABLED and self.guided_q_deg is not None:
+            self.q_deg = [float(v) for v in self.guided_q_deg]  # the operator guides the arm there
+
+    def _do_GetSerialNumber(self, channel: str, _msg: Any, _cb: list) -> Any:
+        return DeviceConfig_pb2.SerialNumber(serial_number=self.serial)
 
     def _do_ReadAllActions(self, channel: str, request: Any, _cb: list) -> Any:
         self._expect(request, Base_pb2.RequestedActionType, "ReadAllActions")
@@ -301,13 +382,13 @@ class FakeGen3:
             if ident == handle.identifier:
                 self._start_action_locked(q, handle, cb)
                 return
-        raise KServerException(ERROR_DEVICE, SUB_INVALID_PARAM, f"no action with handle {handle.identifier}")
+        raise server_error(E.INVALID_PARAM, f"no action with handle {handle.identifier}")
 
     def _do_ExecuteAction(self, channel: str, action: Any, cb: list) -> None:
         self._expect(action, Base_pb2.Action, "ExecuteAction")
         angles = list(action.reach_joint_angles.joint_angles.joint_angles)
         if sorted(a.joint_identifier for a in angles) != list(range(N_JOINTS)):
-            raise KServerException(ERROR_DEVICE, SUB_INVALID_PARAM, "reach_joint_angles needs all seven joints")
+            raise server_error(E.INVALID_PARAM, "reach_joint_angles needs all seven joints")
         target = [0.0] * N_JOINTS
         for a in angles:
             target[a.joint_identifier] = a.value
@@ -331,11 +412,12 @@ class FakeGen3:
     def _do_Refresh(self, channel: str, command: Any, _cb: list) -> Any:
         self._expect(command, BaseCyclic_pb2.Command, "Refresh")
         if self.servoing_mode != Base_pb2.LOW_LEVEL_SERVOING:
-            raise KServerException(ERROR_DEVICE, SUB_WRONG_SERVOING_MODE, "Refresh needs LOW_LEVEL_SERVOING")
+            raise server_error(E.WRONG_SERVOING_MODE, "Refresh needs LOW_LEVEL_SERVOING")
         problem = self._frame_problem(command)
         if problem:
             self.rejected_frames.append(problem)
-        elif self.arm_state != Common_pb2.ARMSTATE_IN_FAULT:
+            return self._feedback_locked()
+        if self.arm_state != Common_pb2.ARMSTATE_IN_FAULT:
             self._follow_locked(command)
         self._last_frame_id = command.frame_id
         return self._feedback_locked()
@@ -344,7 +426,8 @@ class FakeGen3:
 
     def _record(self, name: str, channel: str, msg: Any, timeout_ms: float | None = None) -> None:
         snapshot = copy.deepcopy(msg[1] if name == "OnNotificationActionTopic" else msg)  # not the callback
-        self.calls.append(Call(name, channel, snapshot, time.monotonic_ns(), timeout_ms))
+        self.calls.append(Call(name, channel, snapshot, time.monotonic_ns(), timeout_ms,
+                               thread=threading.current_thread().name))  # fmt: skip
         self.changed.notify_all()
 
     @staticmethod
@@ -354,12 +437,23 @@ class FakeGen3:
 
     def _require_single_level_ready(self, name: str) -> None:
         if self.arm_state == Common_pb2.ARMSTATE_IN_FAULT:
-            raise KServerException(ERROR_DEVICE, SUB_IN_FAULT, f"{name}: the arm is in fault")
+            raise server_error(E.ROBOT_IN_FAULT, f"{name}: the arm is in fault")
         if self.servoing_mode != Base_pb2.SINGLE_LEVEL_SERVOING:
-            raise KServerException(ERROR_DEVICE, SUB_WRONG_SERVOING_MODE, f"{name} needs SINGLE_LEVEL_SERVOING")
+            raise server_error(E.WRONG_SERVOING_MODE, f"{name} needs SINGLE_LEVEL_SERVOING")
+
+    def _reported_state_locked(self) -> int:
+        """The arm state as a state read sees it (counts the reads while the base settles after ClearFaults)."""
+        if self._settling > 0:
+            self._settling -= 1
+            if self._settling == 0:
+                self.arm_state = Common_pb2.ARMSTATE_SERVOING_READY
+            return Common_pb2.ARMSTATE_IN_FAULT
+        return self.arm_state
 
     def _fault_locked(self, joint: int | None, bank_a: int) -> None:
         self.qd_deg_s = [0.0] * N_JOINTS
+        self.admittance_mode = Base_pb2.DISABLED
+        self._settling = 0
         self.arm_state = Common_pb2.ARMSTATE_IN_FAULT
         self.base_fault_bank_a |= bank_a
         if joint is not None:
@@ -391,8 +485,9 @@ class FakeGen3:
             return f"frame {command.frame_id}: command_id differs from frame_id"
         if any(a.flags != 1 for a in actuators):
             return f"frame {command.frame_id}: flags must be 1 (servo enable)"
-        if self._last_frame_id is not None and command.frame_id != (self._last_frame_id + 1) % 0x10000:
-            return f"frame {command.frame_id} after {self._last_frame_id}: out of sequence"
+        last = self._last_frame_id
+        if last is not None and not 0 < (command.frame_id - last) % 0x10000 < 0x8000:
+            return f"frame {command.frame_id} after {last}: not newer, dropped as out of time"
         return ""
 
     def _follow_locked(self, command: Any) -> None:
@@ -411,7 +506,7 @@ class FakeGen3:
         fb = BaseCyclic_pb2.Feedback()
         fb.frame_id = self._last_frame_id or 0
         base = fb.base
-        base.active_state = self.arm_state
+        base.active_state = self._reported_state_locked()
         base.fault_bank_a = self.base_fault_bank_a
         base.fault_bank_b = self.base_fault_bank_b
         base.tool_pose_x, base.tool_pose_y, base.tool_pose_z = 0.4566, 0.0010, 0.4338
@@ -428,8 +523,8 @@ class FakeGen3:
             a.command_id = self._last_frame_id or 0
         return fb
 
-    def _notify_locked(self, event: int, handle: Any, cb: list) -> None:
-        note = Base_pb2.ActionNotification(action_event=event)
+    def _notify_locked(self, event: int, handle: Any, cb: list, abort_details: int = 0) -> None:
+        note = Base_pb2.ActionNotification(action_event=event, abort_details=abort_details)
         if handle is not None:
             note.handle.CopyFrom(handle)
         cb.extend((callback, note) for callback in list(self._subscribers.values()))
@@ -441,9 +536,9 @@ class FakeGen3:
 
     def _start_action_locked(self, target_deg: tuple[float, ...], handle: Any, cb: list) -> None:
         if self.arm_state == Common_pb2.ARMSTATE_IN_FAULT:
-            raise KServerException(ERROR_DEVICE, SUB_IN_FAULT, "cannot execute an action in fault")
+            raise server_error(E.ROBOT_IN_FAULT, "cannot execute an action in fault")
         if self.servoing_mode != Base_pb2.SINGLE_LEVEL_SERVOING:
-            raise KServerException(ERROR_DEVICE, SUB_WRONG_SERVOING_MODE, "actions need SINGLE_LEVEL_SERVOING")
+            raise server_error(E.WRONG_SERVOING_MODE, "actions need SINGLE_LEVEL_SERVOING")
         self._abort_action_locked(cb)
         cancel = threading.Event()
         self._action_cancel = cancel
@@ -456,6 +551,14 @@ class FakeGen3:
         thread.start()
 
     def _run_action(self, target_deg: tuple[float, ...], handle: Any, cancel: threading.Event) -> None:
+        self._fire(Base_pb2.ACTION_PREPROCESS_START, handle)
+        if self.action_behavior == "preprocess_abort":  # e.g. the planner found no way there: no ACTION_ABORT
+            with self.lock:
+                if self._action_cancel is cancel:
+                    self._action_cancel = None
+            self._fire(Base_pb2.ACTION_PREPROCESS_ABORT, handle, E.CONTROL_JOINT_POSITION_LIMIT)
+            return
+        self._fire(Base_pb2.ACTION_PREPROCESS_END, handle)
         self._fire(Base_pb2.ACTION_START, handle)
         aborted = cancel.wait(self.action_duration_s)
         if self.action_behavior == "hang" and not aborted:
@@ -472,9 +575,9 @@ class FakeGen3:
             self._action_cancel = None
         self._fire(Base_pb2.ACTION_END, handle)
 
-    def _fire(self, event: int, handle: Any) -> None:
+    def _fire(self, event: int, handle: Any, abort_details: int = 0) -> None:
         callbacks: list = []
         with self.lock:
-            self._notify_locked(event, handle, callbacks)
+            self._notify_locked(event, handle, callbacks, abort_details)
         for callback, note in callbacks:
             callback(note)

@@ -39,6 +39,9 @@ class BaseClient:
     def ApplyEmergencyStop(self, deviceId=0, options=_OPTS()):
         return self._rpc("ApplyEmergencyStop", None, deviceId, options)
 
+    def SetAdmittance(self, admittance, deviceId=0, options=_OPTS()):
+        return self._rpc("SetAdmittance", admittance, deviceId, options)
+
     def ClearFaults(self, deviceId=0, options=_OPTS()):
         return self._rpc("ClearFaults", None, deviceId, options)
 

@@ -46,6 +46,7 @@ ACTION_PREPROCESS_END = 7
 ACTION_POSTPROCESS_START = 8
 ACTION_POSTPROCESS_ABORT = 9
 ACTION_POSTPROCESS_END = 10
+ACTION_FEEDBACK = 11
 ActionEvent = EnumTypeWrapper(
     "ActionEvent",
     {
@@ -60,6 +61,7 @@ ActionEvent = EnumTypeWrapper(
         "ACTION_POSTPROCESS_START": ACTION_POSTPROCESS_START,
         "ACTION_POSTPROCESS_ABORT": ACTION_POSTPROCESS_ABORT,
         "ACTION_POSTPROCESS_END": ACTION_POSTPROCESS_END,
+        "ACTION_FEEDBACK": ACTION_FEEDBACK,
     },
 )
 
@@ -78,6 +80,23 @@ ActionType = EnumTypeWrapper(
         "SEND_JOINT_SPEEDS": SEND_JOINT_SPEEDS,
         "REACH_POSE": REACH_POSE,
         "REACH_JOINT_ANGLES": REACH_JOINT_ANGLES,
+    },
+)
+
+# Hand guiding (enums/Base/AdmittanceMode.md); SetAdmittance takes an Admittance message.
+UNSPECIFIED_ADMITTANCE_MODE = 0
+CARTESIAN = 1
+JOINT = 2
+NULL_SPACE = 3
+DISABLED = 4
+AdmittanceMode = EnumTypeWrapper(
+    "AdmittanceMode",
+    {
+        "UNSPECIFIED_ADMITTANCE_MODE": UNSPECIFIED_ADMITTANCE_MODE,
+        "CARTESIAN": CARTESIAN,
+        "JOINT": JOINT,
+        "NULL_SPACE": NULL_SPACE,
+        "DISABLED": DISABLED,
     },
 )
 
@@ -164,4 +183,9 @@ class ActionList(Message):
 
 
 class ActionNotification(Message):
-    _FIELDS: ClassVar = {"action_event": ENUM, "handle": message(ActionHandle)}
+    # abort_details: an Errors_pb2.SubErrorCodes value, "details if action_event is equal to ACTION_ABORT"
+    _FIELDS: ClassVar = {"action_event": ENUM, "handle": message(ActionHandle), "abort_details": UINT32}
+
+
+class Admittance(Message):
+    _FIELDS: ClassVar = {"admittance_mode": ENUM}
