@@ -314,6 +314,17 @@ def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
     )  # fmt: skip
 
 
+def rpy_from_rotation(r: np.ndarray) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in rad with R = Rz(yaw)·Ry(pitch)·Rx(roll): the inverse of rotation_from_rpy.
+
+    Pitch in [-π/2, π/2]; at pitch ±π/2 (gimbal lock) only roll ∓ yaw is defined, and roll is set to 0."""
+    r = np.asarray(r, dtype=float)
+    pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
+    if abs(r[2, 0]) < 1.0 - 1e-12:
+        return math.atan2(r[2, 1], r[2, 2]), pitch, math.atan2(r[1, 0], r[0, 0])
+    return 0.0, pitch, math.atan2(-r[0, 1], r[1, 1])
+
+
 def transform(rotation: np.ndarray, position: Sequence[float]) -> np.ndarray:
     t = np.eye(4)
     t[:3, :3] = rotation

@@ -319,7 +319,8 @@ def _plain(value: object) -> object:
 
 # Loading -------------------------------------------------------------------------------------------
 
-_TOP_TABLES = {"controller", "arm", "safety", "sensor", "sim", "valve_positions", "cases", "grid"}
+_TOP_TABLES = {"controller", "arm", "safety", "sensor", "sim", "valve_positions", "cases", "grid",
+               "valve_positions_file"}  # fmt: skip
 _CASE_KEYS = ("name", "n1_0", "n2_0", "tilt_x0_deg", "tilt_y0_deg")
 _GRID_KEYS = ("tilt_x0_deg", "tilt_y0_deg")
 
@@ -330,6 +331,18 @@ class _Header:
     description: str = _param("str", "")
     seed: int = _param("int", 0, _ge(0))
     repetitions: int = _param("int", 1, _ge(1))
+
+
+def load_arm_config(path: str | Path) -> ArmConfig:
+    """Only the [arm] table of a protocol file (the tool transform `valve robot teach` needs), checked as usual."""
+    source = str(path)
+    try:
+        raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ProtocolError(source, "", f"cannot read: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ProtocolError(source, "", f"invalid TOML: {exc}") from exc
+    return _build(ArmConfig, raw.get("arm", {}), "arm", _Context(source, {}))
 
 
 def load_protocol(path: str | Path, overrides: Iterable[str] = ()) -> Protocol:
@@ -509,13 +522,67 @@ def _array_of_tables(raw: Mapping[str, Any], key: str, ctx: _Context) -> list[Ma
     return [_as_table(item, f"{key}[{i}]", ctx) for i, item in enumerate(items)]
 
 
-def _build_valves(raw: Mapping[str, Any], ctx: _Context) -> tuple[ValvePosition, ...]:
+def _build_valves(raw: Mapping[str, Any], ctx: _Context, arm: ArmConfig) -> tuple[ValvePosition, ...]:
+    if "valve_positions_file" in raw:
+        return _valves_from_file(raw, ctx, arm)
     tables = _array_of_tables(raw, "valve_positions", ctx)
     if not tables:
         raise ctx.fail("valve_positions", "at least one [[valve_positions]] is required")
     valves = tuple(_build(ValvePosition, t, f"valve_positions[{i}]", ctx) for i, t in enumerate(tables))
     _check_unique([v.name for v in valves], "valve_positions", ctx)
     return valves
+
+
+# What `valve robot teach` records beside each pose (runner/lab/teach.py); a protocol checks the tool transform.
+_TAUGHT_KEYS = {"taught_utc": "str", "serial": "str", "tool_offset_m": "float", "gripper_yaw_deg": "float"}
+
+
+def _valves_from_file(raw: Mapping[str, Any], ctx: _Context, arm: ArmConfig) -> tuple[ValvePosition, ...]:
+    """`valve_positions_file = "FILE.toml"`, relative to the protocol, instead of [[valve_positions]]."""
+    given = raw["valve_positions_file"]
+    if "valve_positions" in raw:
+        raise ctx.fail("valve_positions_file", "give either valve_positions_file or [[valve_positions]], not both")
+    name = _coerce(given, "str", 0, "valve_positions_file", ctx)
+    _check_rules(name, [_NONEMPTY], "valve_positions_file", ctx)
+    path = Path(ctx.source).parent / name
+    try:
+        table = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        why = getattr(exc, "strerror", None) or exc
+        raise ctx.fail("valve_positions_file", f"cannot read {path}: {why}", name) from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ctx.fail("valve_positions_file", f"{path}: invalid TOML: {exc}", name) from exc
+    return load_valve_positions(table, source=str(path), arm=arm, expected_from=ctx.source)
+
+
+def load_valve_positions(
+    table: Mapping[str, Any], *, source: str, arm: ArmConfig | None = None, expected_from: str = "the protocol"
+) -> tuple[ValvePosition, ...]:
+    """The [[valve_positions]] of a valve positions file; errors name the file (`source`) and the key.
+
+    With `arm`, a pose taught with another tool transform than arm's (from `expected_from`) is refused: the
+    valve frame was computed from it."""
+    fctx = _Context(source, {})
+    _check_keys(table, ["valve_positions"], "", fctx)
+    tables = _array_of_tables(table, "valve_positions", fctx)
+    if not tables:
+        raise fctx.fail("valve_positions", "no [[valve_positions]] in the file")
+    valves = []
+    for i, entry in enumerate(tables):
+        key = f"valve_positions[{i}]"
+        valves.append(_build(ValvePosition, entry, key, fctx, extra_keys=_TAUGHT_KEYS))
+        for k, kind in _TAUGHT_KEYS.items():
+            if k not in entry:
+                continue
+            value = _coerce(entry[k], kind, 0, f"{key}.{k}", fctx)
+            want = None if arm is None or kind != "float" else getattr(arm, k)
+            if want is not None and abs(value - want) > 1e-9:
+                raise fctx.fail(
+                    f"{key}.{k}", f"taught with another tool than arm.{k} = {want:g} of {expected_from}: teach the "
+                    f"pose again, or correct arm.{k}", value
+                )  # fmt: skip
+    _check_unique([v.name for v in valves], "valve_positions", fctx)
+    return tuple(valves)
 
 
 def _build_case(table: Mapping[str, Any], index: int, ctx: _Context) -> Case:
@@ -612,17 +679,18 @@ def _check_consistency(p: Protocol, ctx: _Context) -> None:
 
 def _build_protocol(raw: Mapping[str, Any], ctx: _Context, overrides: tuple[str, ...]) -> Protocol:
     header = _build(_Header, raw, "", ctx, extra_keys=sorted(_TOP_TABLES))
+    arm = _build(ArmConfig, raw.get("arm", {}), "arm", ctx)  # before the valve positions, which may check it
     protocol = Protocol(
         name=header.name,
         description=header.description,
         seed=header.seed,
         repetitions=header.repetitions,
         controller=_build(ControllerConfig, raw.get("controller", {}), "controller", ctx),
-        arm=_build(ArmConfig, raw.get("arm", {}), "arm", ctx),
+        arm=arm,
         safety=_build(SafetyConfig, raw.get("safety", {}), "safety", ctx),
         sensor=_build(SensorMount, raw.get("sensor", {}), "sensor", ctx),
         sim=_build(SimConfig, raw.get("sim", {}), "sim", ctx),
-        valve_positions=_build_valves(raw, ctx),
+        valve_positions=_build_valves(raw, ctx, arm),
         cases=_build_cases(raw, ctx),
         source=ctx.source,
         overrides=overrides,

@@ -1,13 +1,17 @@
-"""Kinova Gen3 lab commands: `valve robot check|home|clear-faults --host H`.
+"""Kinova Gen3 lab commands: `valve robot check|home|clear-faults|recover|teach --host H`.
 
 runner/cli/__init__.py wires them in with `robot.register(app)`, with the old `valve arm status|home|clear-faults
-HOST` spellings as hidden aliases. Output goes through runner/cli/ui.py's console.
+HOST` spellings as hidden aliases. Output goes through runner/cli/ui.py's console. Whatever fails - the arm
+unreachable, the wheel not importing, the arm refusing a call - ends in one line naming the host and what
+failed and a non-zero exit, never a traceback (`--debug` prints it too).
 Credentials come from VALVE_KORTEX_USER / VALVE_KORTEX_PASSWORD or the config file (docs/kortex.md), never from
 the command line, so they do not end up in shell history or in `ps`.
 
 `check` and `status` only read: they open the sessions with the driver's `connect()` (no command mode, no
 Stop(), no servoing-mode change), so they cannot disturb another client driving the arm. `home` moves the arm
-(after a confirmation, unless --yes) and waits a bounded time; `clear-faults` clears faults on request.
+(after a confirmation, unless --yes) and waits a bounded time; `clear-faults` clears faults on request;
+`recover` brings back an arm a killed process left in low-level servoing; `teach` records a valve position
+by hand guiding (runner/lab/teach.py).
 """
 
 from __future__ import annotations
@@ -16,8 +20,10 @@ import contextlib
 import json
 import math
 import time
+import traceback
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
@@ -25,7 +31,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from runner.cli.ui import console, moved
+from runner.cli.ui import console, err_console, moved
 
 if TYPE_CHECKING:
     from drivers.kortex import KortexArm, KortexStatus
@@ -34,6 +40,7 @@ _HOST = typer.Argument(..., metavar="HOST", help="The arm's address (Kinova's de
 _HOST_OPT = typer.Option(..., "--host", metavar="HOST", help="The arm's address (Kinova's default is 192.168.1.10).")
 _YES = typer.Option(False, "--yes", "-y", help="Do not ask for confirmation.")
 _TIMEOUT = typer.Option(30.0, "--timeout", min=0.1, max=300.0, help="Longest wait for the move to end (s).")
+_DEBUG = typer.Option(False, "--debug", help="On a failure, print the traceback too.")
 
 # Hardware facts (reference/hardware.md) for the plausibility checks of `robot check`.
 _TORQUE_LIMIT_NM = (39.0, 39.0, 39.0, 39.0, 9.0, 9.0, 9.0)
@@ -47,20 +54,52 @@ def _fail(exc: Exception) -> NoReturn:
     raise typer.Exit(1)
 
 
+def _say_failure(host: str, exc: BaseException) -> None:
+    """One line naming the host and what failed; for an install problem, Kinova's steps after it."""
+    from drivers.kortex import KortexApiMissingError, KortexError
+
+    if isinstance(exc, KortexApiMissingError):
+        first, _, hint = str(exc).partition("\n")
+        console.print(f"[red]error:[/] {escape(first)}", soft_wrap=True, highlight=False)
+        if hint:
+            console.print(escape(hint), soft_wrap=True, highlight=False)
+        return
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, ValueError) and not isinstance(exc, KortexError):
+        pass  # bad input (an option, a file): the message names it
+    elif not isinstance(exc, KortexError | OSError):
+        text = f"the Gen3 at {host}: {type(exc).__name__}: {text} (`--debug` shows where)"
+    elif host not in text:
+        text = f"the Gen3 at {host}: {text}"
+    console.print(f"[red]error:[/] {escape(text)}", soft_wrap=True, highlight=False)
+
+
+@contextlib.contextmanager
+def _reported(host: str, debug: bool = False) -> Iterator[None]:
+    """Every failure of a robot command: one line, exit 1 (Ctrl-C: 130); the traceback only with --debug."""
+    try:
+        yield
+    except (typer.Exit, typer.Abort, typer.exceptions.TyperException):
+        raise
+    except KeyboardInterrupt:
+        console.print(f"[yellow]interrupted (Ctrl-C)[/]: the session with the Gen3 at {escape(host)} was closed")
+        raise typer.Exit(130) from None
+    except Exception as exc:
+        if debug:
+            err_console.print(escape("".join(traceback.format_exception(exc))), highlight=False, soft_wrap=True)
+        _say_failure(host, exc)
+        raise typer.Exit(1) from None
+
+
 @contextlib.contextmanager
 def _connected(host: str) -> Iterator[KortexArm]:
     """Connect without starting a command mode (a faulted arm can still be inspected); always close."""
-    from drivers.kortex import KortexArm, KortexError
+    from drivers.kortex import KortexArm
 
-    try:
-        arm = KortexArm(host)
-        arm.connect()
-    except KortexError as exc:
-        _fail(exc)
+    arm = KortexArm(host)
+    arm.connect()
     try:
         yield arm
-    except KortexError as exc:
-        _fail(exc)
     finally:
         arm.close()
 
@@ -107,9 +146,10 @@ def _status_json(host: str, st: KortexStatus) -> str:
 def status(
     host: str = _HOST,
     as_json: bool = typer.Option(False, "--json", help="Print the status as one JSON object."),
+    debug: bool = _DEBUG,
 ) -> None:
     """Read the arm's state, servoing mode, fault banks and joints. Exit code 1 when it is in fault."""
-    with _connected(host) as arm:
+    with _reported(host, debug), _connected(host) as arm:
         st = arm.status()
     if as_json:
         typer.echo(_status_json(host, st))
@@ -120,8 +160,8 @@ def status(
     raise typer.Exit(1 if st.in_fault else 0)
 
 
-def _home(host: str, yes: bool, timeout_s: float, clear_command: str) -> None:
-    with _connected(host) as arm:
+def _home(host: str, yes: bool, timeout_s: float, clear_command: str, debug: bool) -> None:
+    with _reported(host, debug), _connected(host) as arm:
         st = arm.status()
         if st.in_fault:
             _fail(RuntimeError(f"the arm is in fault ({st.faults}); inspect it, then `{clear_command}`"))
@@ -136,13 +176,13 @@ def _home(host: str, yes: bool, timeout_s: float, clear_command: str) -> None:
     console.print("[green]at Home[/]")
 
 
-def home(host: str = _HOST, yes: bool = _YES, timeout_s: float = _TIMEOUT) -> None:
+def home(host: str = _HOST, yes: bool = _YES, timeout_s: float = _TIMEOUT, debug: bool = _DEBUG) -> None:
     """Move the arm to its stored Home pose (the firmware plans the move) and wait for it to end."""
-    _home(host, yes, timeout_s, f"valve robot clear-faults --host {host}")
+    _home(host, yes, timeout_s, f"valve robot clear-faults --host {host}", debug)
 
 
-def _clear_faults(host: str, yes: bool) -> None:
-    with _connected(host) as arm:
+def _clear_faults(host: str, yes: bool, debug: bool) -> None:
+    with _reported(host, debug), _connected(host) as arm:
         st = arm.status()
         if not st.in_fault:
             console.print(f"no faults on the arm at {escape(host)} ({st.active_state})")
@@ -154,9 +194,9 @@ def _clear_faults(host: str, yes: bool) -> None:
     console.print(f"[green]faults cleared[/]: {after.active_state}")
 
 
-def clear_faults(host: str = _HOST, yes: bool = _YES) -> None:
+def clear_faults(host: str = _HOST, yes: bool = _YES, debug: bool = _DEBUG) -> None:
     """Clear the arm's faults: the operator's explicit request, once the cause is understood."""
-    _clear_faults(host, yes)
+    _clear_faults(host, yes, debug)
 
 
 # ---- `valve robot ...` (--host) ---------------------------------------------------------------------------
@@ -174,21 +214,6 @@ class ToolCheck:
     @property
     def distance_m(self) -> float:
         return float(np.linalg.norm(self.offset_m))
-
-
-def _reported_tool_pose(arm: KortexArm) -> tuple[float, float, float, float, float, float] | None:
-    """The tool pose in the feedback frame that `status()` just read (x y z m, θx θy θz °).
-
-    The driver does not expose it yet (KortexStatus has no tool pose): read the frame it keeps."""
-    fb = getattr(arm, "_fb", None)
-    base = getattr(fb, "base", None)
-    if base is None:
-        return None
-    names = ("tool_pose_x", "tool_pose_y", "tool_pose_z", "tool_pose_theta_x", "tool_pose_theta_y", "tool_pose_theta_z")
-    try:
-        return tuple(float(getattr(base, n)) for n in names)  # type: ignore[return-value]
-    except (AttributeError, TypeError, ValueError):
-        return None
 
 
 def tool_check(q_rad: np.ndarray, pose: tuple[float, float, float, float, float, float]) -> ToolCheck:
@@ -308,13 +333,14 @@ def robot_check(
         0.12, "--tool-offset", min=0.0, max=0.5, help="valve's tool point along the flange z (m), for comparison."
     ),
     as_json: bool = typer.Option(False, "--json", help="Print the check as one JSON object."),
+    debug: bool = _DEBUG,
 ) -> None:
     """Connect read-only and check the arm: state, faults, tool configuration, joint angles, units. No motion.
 
     Exit code 0 when the arm is ready and every check passes, 1 otherwise."""
-    with _connected(host) as arm:
+    with _reported(host, debug), _connected(host) as arm:
         st = arm.status()
-        pose = _reported_tool_pose(arm)
+    pose = st.tool_pose_m_deg
     tool = None if pose is None else tool_check(st.joint_state.q_rad, pose)
     checks = plausibility(st, tool)
     passed = all(ok for _, ok, _ in checks)
@@ -346,22 +372,138 @@ def robot_check(
     raise typer.Exit(0 if st.ready and passed else 1)
 
 
-def robot_home(host: str = _HOST_OPT, yes: bool = _YES, timeout_s: float = _TIMEOUT) -> None:
+def robot_home(host: str = _HOST_OPT, yes: bool = _YES, timeout_s: float = _TIMEOUT, debug: bool = _DEBUG) -> None:
     """Move the arm to its stored Home pose (asks first unless --yes) and wait at most --timeout for it to end."""
-    _home(host, yes, timeout_s, f"valve robot clear-faults --host {host}")
+    _home(host, yes, timeout_s, f"valve robot clear-faults --host {host}", debug)
 
 
-def robot_clear_faults(host: str = _HOST_OPT, yes: bool = _YES) -> None:
-    """Clear the arm's faults: the operator's explicit request, once the cause is understood."""
-    _clear_faults(host, yes)
+def robot_clear_faults(host: str = _HOST_OPT, yes: bool = _YES, debug: bool = _DEBUG) -> None:
+    """Clear the arm's faults: single-level servoing, emergency stop, ClearFaults, then the state once settled.
+
+    The operator's explicit request, once the cause is understood."""
+    _clear_faults(host, yes, debug)
+
+
+def robot_recover(host: str = _HOST_OPT, yes: bool = _YES, debug: bool = _DEBUG) -> None:
+    """Bring back an arm a killed process left in low-level servoing or in fault, and show the state it is left in.
+
+    Sets single-level servoing (the base holds the arm), sends Stop(), clears the faults if there are any.
+    Asks first unless --yes: only when no other client is driving the arm. Exit 0 when the arm ends ready."""
+    with _reported(host, debug), _connected(host) as arm:
+        before = arm.status()
+        console.print(_status_table(host, before))
+        if before.ready and before.servoing_mode == "SINGLE_LEVEL_SERVOING":
+            console.print(f"nothing to recover: the Gen3 at {escape(host)} is ready, in single-level servoing")
+            return
+        if not yes:
+            typer.confirm(
+                f"Take the arm at {host} out of {before.servoing_mode} and clear its faults? Only if no other "
+                "client is driving it; keep a hand on the emergency stop",
+                abort=True,
+            )
+        report = arm.recover()
+    console.print("done: " + escape(", ".join(report.steps)), soft_wrap=True)
+    console.print(_status_table(host, report.after))
+    after = report.after
+    if after.faults:
+        console.print(f"[red]faults:[/] {escape(after.faults)}", soft_wrap=True)
+    verdict = "[green]ready[/]" if after.ready else "[red]in fault[/]" if after.in_fault else "[red]not ready[/]"
+    console.print(f"Gen3 at {escape(host)}: {verdict} ({after.active_state}, {after.servoing_mode})")
+    raise typer.Exit(0 if after.ready else 1)
+
+
+_NAME = typer.Argument(..., metavar="NAME", help="The valve position's name, as a protocol uses it.")
+_OUT = typer.Option(..., "--out", metavar="FILE.toml",
+                    help="The valve positions file: the entry is added, or replaces the one of the same name.")
+_PROTOCOL = typer.Option(None, "--protocol", help="Take the tool transform (arm.tool_offset_m, arm.gripper_yaw_deg) "
+                         "from this protocol.")
+_TOOL_OFFSET = typer.Option(None, "--tool-offset", min=0.0, max=0.5,
+                            help="The tool point along the flange z (m); default 0.12, or the protocol's.")
+_GRIPPER_YAW = typer.Option(None, "--gripper-yaw", min=-360.0, max=360.0,
+                            help="The gripper's yaw on the flange (°); default 0, or the protocol's.")
+_ADMITTANCE = typer.Option("cartesian", "--admittance", help="Hand guiding: cartesian, joint or null-space.")
+
+
+def robot_teach(
+    name: str = _NAME,
+    host: str = _HOST_OPT,
+    out: Path = _OUT,
+    protocol: Path | None = _PROTOCOL,
+    tool_offset_m: float | None = _TOOL_OFFSET,
+    gripper_yaw_deg: float | None = _GRIPPER_YAW,
+    admittance: str = _ADMITTANCE,
+    yes: bool = _YES,
+    debug: bool = _DEBUG,
+) -> None:
+    """Teach a valve position by hand: admittance mode, guide the gripper onto the valve, press Enter.
+
+    The operator puts the gripper on the valve with its axis along the valve's axis; the valve frame (the tool
+    pose through the protocol's tool transform) is written as a [[valve_positions]] entry of FILE, which a
+    protocol then names with valve_positions_file. The arm leaves admittance mode on every way out."""
+    from drivers.kortex import ADMITTANCE_MODES
+    from runner.lab import teach
+
+    with _reported(host, debug):
+        # Everything that can be wrong with the input stops here, before the arm is touched.
+        if admittance not in ADMITTANCE_MODES:
+            raise ValueError(f"--admittance {admittance!r}: expected one of {', '.join(ADMITTANCE_MODES)}")
+        if not out.parent.is_dir():
+            raise ValueError(f"--out {out}: the folder {out.parent} does not exist")
+        tool = _teach_tool(protocol, tool_offset_m, gripper_yaw_deg)
+        entries = teach.read_entries(out)
+        teach.check_entries(out, teach.with_entry(entries, teach.placeholder(name, tool))[0], tool)
+        with _connected(host) as arm:
+            serial = arm.serial_number()
+            st = arm.status()
+            console.print(f"Gen3 at {escape(host)} (serial {escape(serial or 'unknown')}): {st.active_state}, "
+                          f"{st.servoing_mode}; tool point {tool.offset_m:g} m along the flange z, gripper yaw "
+                          f"{tool.yaw_deg:g}°", soft_wrap=True)  # fmt: skip
+            if not yes:
+                typer.confirm(f"Put the arm in {admittance} admittance (hand guiding)? It will yield to a push",
+                              abort=True)  # fmt: skip
+            with arm.admittance(admittance):
+                console.print(
+                    f"Guide the gripper onto valve {escape(name)}, its axis along the valve's axis, then press "
+                    "Enter to record (Ctrl-C or the end of input records nothing).", soft_wrap=True
+                )  # fmt: skip
+                try:
+                    console.input("", markup=False)
+                except EOFError:
+                    raise ValueError(f"end of input before Enter: nothing recorded; the Gen3 at {host} left "
+                                     "admittance mode") from None  # fmt: skip
+                q = arm.read_state().q_rad
+        entry = teach.taught_entry(name, q, tool, serial)
+        entries, replaced = teach.with_entry(entries, entry)
+        teach.write_entries(out, entries)
+    console.print(
+        f"[green]{'replaced' if replaced else 'added'}[/] {escape(name)} in {escape(str(out))}: position "
+        f"{entry['position_m']} m, rpy {entry['rpy_deg']}°; the arm left admittance mode", soft_wrap=True
+    )  # fmt: skip
+
+
+def _teach_tool(protocol: Path | None, offset_m: float | None, yaw_deg: float | None) -> Any:
+    """The tool transform: the protocol's [arm] table, or the options, or the schema's defaults."""
+    from protocols.schema import load_arm_config
+    from runner.lab.teach import ToolTransform
+
+    if protocol is not None:
+        if offset_m is not None or yaw_deg is not None:
+            raise ValueError("--protocol gives the tool transform: leave out --tool-offset and --gripper-yaw")
+        return ToolTransform.of(load_arm_config(protocol))
+    default = ToolTransform()
+    return ToolTransform(default.offset_m if offset_m is None else offset_m,
+                         default.yaw_deg if yaw_deg is None else yaw_deg)  # fmt: skip
 
 
 def register(app: typer.Typer) -> None:
-    """Add the `robot` group (check, home, clear-faults; --host) and the old `arm` group (HOST) as a hidden alias."""
-    robot_app = typer.Typer(name="robot", help="Kinova Gen3: check, home, clear-faults.", no_args_is_help=True)
+    """Add the `robot` group (--host) and the old `arm` group (HOST) as a hidden alias."""
+    robot_app = typer.Typer(name="robot", help="Kinova Gen3: check, home, clear-faults, recover, teach.",
+                            no_args_is_help=True)  # fmt: skip
     robot_app.command(name="check")(robot_check)
     robot_app.command(name="home")(robot_home)
     robot_app.command(name="clear-faults")(robot_clear_faults)
+    robot_app.command(name="recover")(robot_recover)
+    robot_app.command(name="teach")(robot_teach)
     app.add_typer(robot_app, name="robot")
     arm_app = typer.Typer(name="arm", help="Old spelling of `valve robot`.", no_args_is_help=True)
     arm_app.command(name="status")(moved("arm status HOST", "robot check --host HOST", status))

@@ -410,6 +410,21 @@ def plan(
         for e in sp.errors():
             error(escape(f"{protocol.source}: {e}"))
         raise typer.Exit(EXIT_BAD_INPUT)
+    if hardware:  # what the hardware run would refuse before touching anything: say it now
+        checked_kortex_install()
+
+
+def checked_kortex_install() -> None:
+    from runner.lab.devices import preflight_kortex
+
+    try:
+        preflight_kortex()
+    except Exception as exc:  # KortexApiMissingError (why, then the install steps) or KortexCredentialsError
+        first, _, hint = str(exc).partition("\n")
+        error(escape(f"the hardware run cannot start: {first}"))
+        if hint:
+            console.print(escape(hint), soft_wrap=True, highlight=False)
+        raise typer.Exit(EXIT_BAD_INPUT) from None
 
 
 def register(app: typer.Typer) -> None:

@@ -193,10 +193,16 @@ def preflight(spec: RigSpec) -> None:
     """What can fail before any device is touched: the Kortex API wheel and the credentials."""
     spec.check()
     if spec.driver == "hardware":
-        from drivers.kortex import KortexCredentials, load_kortex_api
+        preflight_kortex()
 
-        load_kortex_api()  # KortexApiMissingError with the install steps
-        KortexCredentials.resolve()  # KortexCredentialsError saying where they are looked for
+
+def preflight_kortex() -> None:
+    """The Kortex API wheel imports (KortexApiMissingError: why, and the install steps) and the credentials
+    resolve (KortexCredentialsError: where they are looked for)."""
+    from drivers.kortex import KortexCredentials, load_kortex_api
+
+    load_kortex_api()
+    KortexCredentials.resolve()
 
 
 def open_rig(spec: RigSpec, protocol: ExperimentProtocol, *, start_q_rad: np.ndarray | None = None) -> Rig:

@@ -145,6 +145,7 @@ class FakeGen3:
         self.refresh_timeouts = 0  # the next n Refresh/RefreshFeedback calls time out
         self.fail_next: dict[str, BaseException] = {}  # name -> exception raised once by the next such call
         self.failing: dict[str, BaseException] = {}  # name -> exception raised by every such call until removed
+        self._fail_after: dict[str, list] = {}  # name -> [calls to let through, exception]: see fail_after()
         self.gates: dict[str, threading.Event] = {}  # name -> the next such call waits for the event (stuck)
         self.arrived: list[str] = []  # calls that reached a gate
         self.settle_reads = 0  # after ClearFaults, this many state reads still report ARMSTATE_IN_FAULT
@@ -181,6 +182,11 @@ class FakeGen3:
         """Block until `count` calls named `name` were recorded, or the timeout; no sleeping in tests."""
         with self.changed:
             return self.changed.wait_for(lambda: sum(c.name == name for c in self.calls) >= count, timeout)
+
+    def fail_after(self, name: str, calls: int, exc: BaseException) -> None:
+        """Let `calls` more calls named `name` through, then make the next one raise `exc`."""
+        with self.lock:
+            self._fail_after[name] = [calls, exc]
 
     def wait_arrived(self, name: str, *, timeout: float = 2.0) -> bool:
         """Block until a call named `name` waits at its gate (`gates`)."""
@@ -262,6 +268,11 @@ class FakeGen3:
             self.refresh_timeouts -= 1
             raise TimeoutError  # the wheel's future.result(timeout) raises it without a message
         failure = self.fail_next.pop(name, None) or self.failing.get(name)
+        later = self._fail_after.get(name)
+        if failure is None and later is not None:
+            if later[0] == 0:
+                failure = self._fail_after.pop(name)[1]
+            later[0] -= 1
         if failure is not None:
             raise failure
         return handler(channel, msg, callbacks)
