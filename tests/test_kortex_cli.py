@@ -379,6 +379,8 @@ def test_plan_hardware_checks_what_the_hardware_run_needs(gen3, monkeypatch, tmp
 def test_robot_recover_brings_back_an_arm_left_in_low_level_servoing(gen3, valve):
     sim = importlib.import_module("kortex_api._sim")
     gen3.servoing_mode, gen3.arm_state = 3, sim.Common_pb2.ARMSTATE_SERVOING_LOW_LEVEL  # a killed client's arm
+    checked = valve("robot", "check", "--host", "127.0.0.1")
+    assert checked.exit_code == 1 and "`valve robot recover --host 127.0.0.1`" in checked.output
     refused = valve("robot", "recover", "--host", "127.0.0.1", input="n\n")
     assert refused.exit_code != 0 and "SetServoingMode" not in gen3.names()
     done = valve("robot", "recover", "--host", "127.0.0.1", "--yes")

@@ -369,6 +369,12 @@ def robot_check(
             "[green]ready[/]" if st.ready and passed else "[red]in fault[/]" if st.in_fault else "[red]not ready[/]"
         )
         console.print(f"Gen3 at {escape(host)}: {verdict}")
+        if st.servoing_mode == "LOW_LEVEL_SERVOING":
+            console.print(
+                "the arm is in low-level servoing: another client streams to it, or one that did was killed; "
+                f"if none is running, `valve robot recover --host {escape(host)}`",
+                soft_wrap=True,
+            )
     raise typer.Exit(0 if st.ready and passed else 1)
 
 
