@@ -868,6 +868,24 @@ def test_the_first_frame_after_reentering_low_level_is_newer(gen3):
     assert gen3.rejected_frames == []  # and the actuators never saw an id that was not newer
 
 
+def test_rearm_during_the_hand_over_waits_for_it_then_streams_again(gen3):
+    with make("low_level", watchdog_s=0.05) as arm:
+        arm.send_joint_velocities([0, 0, 0, 0, 0, 0, CAP])
+        stuck = threading.Event()
+        gen3.gates["SetServoingMode"] = stuck  # the hand-over's call hangs
+        assert arm.watchdog_tripped.wait(WAIT_S)
+        assert gen3.wait_arrived("SetServoingMode", timeout=WAIT_S)
+        rearm = threading.Thread(target=arm.rearm, name="test-rearm")
+        rearm.start()
+        stuck.set()
+        rearm.join(WAIT_S)
+        assert not rearm.is_alive()
+        ticks(gen3, "Refresh", 5)
+        arm.send_joint_velocities(np.zeros(7))  # streaming again
+        assert gen3.servoing_mode == LOW
+    assert gen3.rejected_frames == []
+
+
 def test_the_session_timeout_callback_means_sixty_seconds_of_silence(gen3, caplog):
     with make() as arm:
         arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
@@ -943,6 +961,20 @@ def test_admittance_is_left_on_every_way_out(gen3, double, how):
         arm.close()
     modes = [c.msg.admittance_mode for c in gen3.calls_named("SetAdmittance")]
     assert modes == [double.Base_pb2.CARTESIAN, double.Base_pb2.DISABLED]
+
+
+def test_a_failed_exit_from_admittance_is_told_and_close_tries_again(gen3, double):
+    arm = make()
+    arm.connect()
+    try:
+        gen3.fail_after("SetAdmittance", 1, TimeoutError())  # entering works, leaving times out
+        with pytest.raises(KortexError, match="may still be in admittance mode") as info, arm.admittance():
+            raise _Boom
+        assert isinstance(info.value.__cause__, _Boom)
+        assert gen3.admittance_mode == double.Base_pb2.CARTESIAN
+    finally:
+        arm.close()
+    assert gen3.admittance_mode == double.Base_pb2.DISABLED
 
 
 def test_close_leaves_admittance_when_the_block_never_ended(gen3, double):

@@ -227,17 +227,24 @@ class LabActions:
             log.info("Gen3 at %s in %s admittance (hand guiding)", self.host, mode)
         try:
             yield
-        except BaseException:
+        except GeneratorExit:  # the block was abandoned, not ended: close() (or the exit hook) leaves admittance
+            raise
+        except BaseException as exc:
             with _deferred_signals():
-                self._leave_admittance()
+                errors = self._leave_admittance()
+            if errors:  # what the operator must know now, more than why the block ended
+                raise self._still_in_admittance(errors[0]) from exc
             raise
         with _deferred_signals():
             errors = self._leave_admittance()
         if errors:
-            raise KortexError(
-                f"the Gen3 at {self.host} may still be in admittance mode: SetAdmittance(DISABLED) failed: "
-                f"{errors[0]}. Take it out of admittance in Kinova's Web App, or use the emergency stop"
-            )
+            raise self._still_in_admittance(errors[0])
+
+    def _still_in_admittance(self, cause: Exception) -> KortexError:
+        return KortexError(
+            f"the Gen3 at {self.host} may still be in admittance mode: SetAdmittance(DISABLED) failed: {cause}. "
+            "Take it out of admittance in Kinova's Web App, or use the emergency stop"
+        )
 
     def _leave_admittance(self) -> list[Exception]:
         base_pb2 = self._api.Base_pb2

@@ -397,7 +397,11 @@ class KortexArm(LabActions):
 
     def _resume_stream(self) -> None:
         stream = self._ll if self.mode == "low_level" else self._hl
-        if self._started and not self._closed and self._error is None and not stream.alive:
+        if not self._started or self._closed or self._error is not None:
+            return
+        if self.mode == "low_level" and self._ll.leaving:
+            self._ll.stop()  # a hand-over still under way finishes first
+        if not stream.alive:
             self._start_stream()
 
     @contextlib.contextmanager

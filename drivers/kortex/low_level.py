@@ -65,6 +65,7 @@ class LowLevelStream(StreamThread):
         """Kinova's order: measure, build the first frame from the measurement, switch mode, send it, stream."""
         arm = self._arm
         base_pb2 = arm._api.Base_pb2
+        self.stop()  # a hand-over under way (a trip just now) finishes first: no two streams, no stray helper
         fb, t_ns = arm._refresh_feedback()
         state = arm._to_state(fb, t_ns)
         arm._raise_latched()
