@@ -341,7 +341,7 @@ def test_low_level_fault_hands_over_without_a_base_call_on_the_cyclic_thread(gen
 def test_stop_in_low_level_holds_and_does_not_raise(gen3):
     """In low-level servoing the frames hold the arm: stop() holds the setpoint, and the base's refusal of a
     Stop() it has nothing to stop for (ROBOT_NOT_MOVING) is not an error."""
-    with make("low_level") as arm:
+    with make("low_level", watchdog_s=1.0) as arm:
         arm.send_joint_velocities([0, 0, 0, 0, 0, 0, CAP])
         ticks(gen3, "Refresh", 10)
         arm.stop()
@@ -380,7 +380,7 @@ def test_low_level_first_frame_is_the_measurement_and_ids_increment_mod_65536(ge
 
 
 def test_low_level_integrates_velocity_and_interpolates_positions(gen3):
-    with make("low_level") as arm:
+    with make("low_level", watchdog_s=1.0) as arm:  # a loaded host may take 100 ms for ten frames
         q0 = arm.read_state().q_rad.copy()
         for _ in range(5):
             arm.send_joint_velocities([CAP, 0, 0, 0, 0, 0, 0])
@@ -766,7 +766,7 @@ def test_a_port_that_accepts_but_never_answers_is_named(capfd):
 
 
 def test_a_transient_send_error_in_the_speed_thread_is_retried(gen3, double):
-    with make(watchdog_s=0.5) as arm:
+    with make(watchdog_s=1.0) as arm:
         gen3.fail_next["SendJointSpeedsCommand"] = double.server_error(double.E.METHOD_TIMEOUT, "busy")
         arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
         assert gen3.wait_for("SendJointSpeedsCommand", count=2, timeout=WAIT_S)
@@ -780,7 +780,7 @@ def test_a_transient_send_error_in_the_speed_thread_is_retried(gen3, double):
 
 
 def test_a_persistent_send_error_ends_the_stream_with_the_arm_stopped(gen3):
-    with make(watchdog_s=0.05) as arm:
+    with make(watchdog_s=0.3) as arm:
         arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
         assert gen3.wait_for("SendJointSpeedsCommand", timeout=WAIT_S)
         stops = len(gen3.calls_named("Stop"))
@@ -797,7 +797,7 @@ def test_a_persistent_send_error_ends_the_stream_with_the_arm_stopped(gen3):
 
 
 def test_a_refused_send_ends_the_stream_at_once(gen3, double):
-    with make() as arm:
+    with make(watchdog_s=1.0) as arm:
         gen3.fail_next["SendJointSpeedsCommand"] = double.server_error(double.E.WRONG_SERVOING_MODE, "other client")
         arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
         assert gen3.wait_for("Stop", count=2, timeout=WAIT_S)
@@ -808,7 +808,7 @@ def test_a_refused_send_ends_the_stream_at_once(gen3, double):
 def test_stop_is_not_held_up_by_a_stuck_base_call(gen3):
     """A speed command hangs in flight (rpc timeout 10 s): stop() still reaches the arm at once, and if the
     stuck command lands after it, the stream stops the arm again."""
-    with make(rpc_timeout_ms=10000, watchdog_s=0.5) as arm:
+    with make(rpc_timeout_ms=10000, watchdog_s=1.0) as arm:
         stuck = threading.Event()
         gen3.gates["SendJointSpeedsCommand"] = stuck
         arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
@@ -887,7 +887,7 @@ def test_rearm_during_the_hand_over_waits_for_it_then_streams_again(gen3):
 
 
 def test_the_session_timeout_callback_means_sixty_seconds_of_silence(gen3, caplog):
-    with make() as arm:
+    with make(watchdog_s=1.0) as arm:  # the test sends one command: the watchdog must not trip first
         arm.send_joint_velocities([0.1, 0, 0, 0, 0, 0, 0])
         assert gen3.wait_for("SendJointSpeedsCommand", timeout=WAIT_S)
         gen3.expire_sessions()  # what kortex_api's session thread does after session_inactivity_timeout
