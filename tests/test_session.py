@@ -382,11 +382,20 @@ def test_netft_sim_puts_the_real_reader_on_the_path(tmp_path: Path) -> None:
     path = Path(r.path)
     wrench = messages(path, record.FT_WRENCH)
     ticks = len(messages(path, record.LOOP_TIMING))
-    seq = [w["rdt_sequence"] for w in wrench]
     assert len(wrench) > 5 * ticks  # the box streams at 1 kHz under a 100 Hz loop
-    assert all(b > a for a, b in itertools.pairwise(seq))  # every sample once, in order
+    # Every sample once, in order: ft_sequence (the box's own counter) runs on across stream restarts.
+    ft = [w["ft_sequence"] for w in wrench]
+    assert all(b > a for a, b in itertools.pairwise(ft))
+    # rdt_sequence begins at 1 with each stream: a lease renewal (a long trial, or a slow host's) or a silence
+    # restart begins another. Every stream was asked for; within each, a gap only where the reader counted a loss.
     counters = json.loads(metadata(path)[record.META_OUTCOME]["sensor_counters"])
-    assert seq[-1] - seq[0] + 1 - len(seq) <= counters["lost"]  # a gap only where the reader counted a loss
+    streams: list[list[int]] = [[]]
+    for w in wrench:
+        if streams[-1] and w["rdt_sequence"] <= streams[-1][-1]:
+            streams.append([])
+        streams[-1].append(w["rdt_sequence"])
+    assert len(streams) <= counters["start_requests"] + counters["resyncs"]
+    assert sum(s[-1] - s[0] + 1 - len(s) for s in streams) <= counters["lost"]
     contact = [w for w in wrench if abs(w["ty_nm"]) > 0.05]
     assert contact, "the valve's reaction torque reached the log through the box"
     assert metadata(path)[record.META_TRIAL]["sensor"] == "netft-sim"
