@@ -38,6 +38,7 @@ import subprocess
 import sys
 import time
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Self
@@ -404,6 +405,9 @@ class _TrialLogBase:
     path: Path
     _result: Path | None
     _channels: dict
+    # Called with every message's topic, log time and encoded bytes (the log's own), in the caller's
+    # thread, after the message is in the log: the live view's tee (runner.live.feed). It must not block.
+    tap: Callable[[str, int, bytes], None] | None = None
 
     def _no_channel(self, topic: str) -> Exception:
         if self._result is not None:
@@ -486,6 +490,8 @@ class TrialLog(_TrialLogBase):
         sequence = channel[1]
         channel[1] = (sequence + 1) & _U32_MASK
         self._mcap.add_message(channel[0], log_time_ns, data, log_time_ns, sequence)
+        if self.tap is not None:
+            self.tap(topic, log_time_ns, data)
 
     def flush(self) -> None:
         """Close the open chunk and hand it to the OS: a crash after this loses nothing written before it."""
@@ -640,6 +646,8 @@ class ProcessTrialLog(_TrialLogBase):
         pending += data
         if len(pending) >= _SEND_BYTES:
             self._send_pending()
+        if self.tap is not None:
+            self.tap(topic, log_time_ns, data)
 
     def flush(self) -> None:
         """Hand everything written so far to the writer and ask it to close its chunk (it does not wait)."""
