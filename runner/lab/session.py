@@ -398,8 +398,10 @@ def execute_trial(
     stop_requested: Callable[[], bool],
     stop_reason: Callable[[], str] | None,
     confirm: Callable[[str], Any] | None,
+    on_log: Callable[[Any, dict[str, object]], None] | None = None,
 ) -> TrialResult:
-    """One trial into its log; run_trial stops the arm on every way out and re-raises what it cannot handle."""
+    """One trial into its log; run_trial stops the arm on every way out and re-raises what it cannot handle.
+    on_log(log, meta): called once the log is open (the live view tees it: runner.live.feed)."""
     p, t = job.protocol, job.trial
     path = Path(job.out_dir) / f"{t.trial_id}.mcap"
     # On the wall clock the log is written by a process of its own (a chunk close stalls the caller by
@@ -408,6 +410,8 @@ def execute_trial(
     rt_loop = wall_clock_loop(devices.rt_priority) if wall else contextlib.nullcontext(None)
     with open_trial_log(path, writer="process" if wall else "inline", trial_meta=job.meta,
                         protocol_json=p.to_json(), protocol_sha256=p.sha256()) as log, rt_loop as granted:  # fmt: skip
+        if on_log is not None:
+            on_log(log, job.meta)
         preamble = job.preamble
         if granted is not None:  # the loop's scheduling, in the log beside its timing
             preamble += ((record.EVENT_MESSAGE, f"loop thread: SCHED_FIFO {rt.PRIORITY_LOOP}" if granted
@@ -549,6 +553,7 @@ class SessionRunner:
         stop: Any = None,
         jobs: int = 1,
         observer: SessionObserver | None = None,
+        on_log: Callable[[Any, dict[str, object]], None] | None = None,
     ) -> None:
         self.session = session
         self.protocol = protocol
@@ -557,6 +562,7 @@ class SessionRunner:
         self.stop = stop if stop is not None else NoInterrupts()
         self.jobs = max(1, jobs)
         self.observer = observer or SessionObserver()
+        self.on_log = on_log  # the live view: its server is this process's, so the trials run here
         self._inflight: dict[str, Trial] = {}
         self._devices_meta: dict[str, str] | None = None
 
@@ -651,7 +657,8 @@ class SessionRunner:
         # Parallel only where nothing is real: simulated devices, simulated clock, prompts answered yes.
         spec = self.session.spec
         parallel = (self.jobs > 1 and len(trials) > 1 and isinstance(self.operator, AutoOperator)
-                    and spec.driver == "sim" and spec.sensor == "sim" and not spec.wall_clock)  # fmt: skip
+                    and spec.driver == "sim" and spec.sensor == "sim" and not spec.wall_clock
+                    and self.on_log is None)  # fmt: skip
         if not parallel:
             self.jobs = 1
             return _Inline(self._run_inline)
@@ -702,7 +709,7 @@ class SessionRunner:
             devices = self.rig.trial_devices(t)
             return execute_trial(
                 job, devices, stop_requested=self.stop, stop_reason=self.stop.reason,
-                confirm=lambda text: self.operator.ask(t.trial_id, GRASP, text),
+                confirm=lambda text: self.operator.ask(t.trial_id, GRASP, text), on_log=self.on_log,
             )  # fmt: skip
         except Exception as exc:  # run_trial already stopped the arm and closed the log as failed
             return TrialResult(
