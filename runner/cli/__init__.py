@@ -27,6 +27,7 @@ from runner.cli import (  # noqa: E402
     admittance,
     analysis,
     bench,
+    live,
     netft,
     robot,
     run,
@@ -52,6 +53,7 @@ robot.register(app)
 netft.register(app)
 sim.register(app)
 admittance.register(app)
+live.register(app)
 
 
 def main() -> None:

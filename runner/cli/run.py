@@ -26,6 +26,18 @@ from rich.markup import escape
 from rich.table import Table
 
 from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
+from runner.cli.live import (
+    LIVE,
+    LIVE_HOST,
+    LIVE_PORT,
+    LIVE_RATE,
+    PANEL,
+    LiveOptions,
+    View,
+    check_live,
+    open_view,
+    plan_estimates,
+)
 from runner.cli.ui import console, error
 from runner.lab.devices import RigError, RigSpec, open_rig, preflight
 from runner.lab.interrupt import Interrupts
@@ -267,14 +279,18 @@ def execute(
     command: str,
     plan_text: str,
     plan_answer: Answer,
+    view: View | None = None,
 ) -> int:
-    """Run `trials` of an open session on its rig; returns the exit code. Never raises on an interrupt."""
+    """Run `trials` of an open session on its rig; returns the exit code. Never raises on an interrupt.
+    `view`: the live view (runner/cli/live.py), when there is one."""
+    view = view or View()
     journal = session.journal
     journal.append("", ANSWER, plan_text, kind=PLAN, answer=plan_answer.note, yes=True)
     # --yes answers the dry run's prompts; on the hardware a person must answer them (a valve to move, a grasp
     # to look at), so there --yes only skips the plan confirmation.
     auto = yes and spec.driver == "sim"
-    operator = AutoOperator(journal) if auto else TerminalOperator(journal, read_line, irq)
+    operator = AutoOperator(journal) if auto else TerminalOperator(journal, view.read_line(read_line), irq)
+    operator = view.operator(operator)
     wall0 = time.perf_counter()
     try:
         with contextlib.ExitStack() as stack:
@@ -285,7 +301,8 @@ def execute(
                 error(escape(f"could not open the devices ({spec.kind}): {exc}"))
                 return EXIT_INCOMPLETE
             runner = SessionRunner(
-                session, protocol, rig, operator, stop=irq, jobs=jobs, observer=_observer(len(trials))
+                session, protocol, rig, operator, stop=irq, jobs=jobs, observer=view.observer(_observer(len(trials))),
+                on_log=view.on_log,
             )
             outcome = runner.run(trials, command=command)
     except KeyboardInterrupt:  # a second signal, or one while the devices connected or closed
@@ -363,10 +380,17 @@ def run(
     yes: bool = typer.Option(
         False, "--yes", "-y", help="Skip the confirmation; answer the dry run's operator prompts."
     ),
+    live: bool = LIVE,
+    live_port: int = LIVE_PORT,
+    live_host: str = LIVE_HOST,
+    live_rate: float = LIVE_RATE,
+    panel: bool = PANEL,
 ) -> None:
     """Run every trial of PROTOCOL into a session directory: one MCAP log per trial and a journal."""
     with console_logging():
         protocol = load_checked(protocol_path, overrides)
+        view_opts = LiveOptions(live, live_host, live_port, live_rate, panel)
+        check_live(view_opts)
         spec = rig_spec(sim, robot, sensor, realtime, netft_host, netft_port, netft_http_port, physics, physics_params,
                         rt_priority)  # fmt: skip
         checked_physics(spec, protocol)
@@ -376,19 +400,19 @@ def run(
             check_new_dir(out)
         except SessionError as exc:
             fail(str(exc))
-        checked_plan(protocol, trials, spec)
+        plan = checked_plan(protocol, trials, spec)
         text = plan_prompt(len(trials), spec, out)
         answer = confirm_plan(text, yes)
         if not answer.yes:
             fail(f"not confirmed ({answer.note}): nothing was started", EXIT_INCOMPLETE)
-        with Interrupts() as irq:
+        with open_view(view_opts, protocol, trials, plan_estimates(plan)) as view, Interrupts() as irq:
             try:
                 session = create_session(out, protocol, trials, spec, limit=limit)
             except (SessionError, OSError) as exc:
                 fail(str(exc))
             try:
                 code = execute(session, protocol, trials, spec, irq, yes=yes, jobs=jobs or _default_jobs(),
-                               command="run", plan_text=text, plan_answer=answer)  # fmt: skip
+                               command="run", plan_text=text, plan_answer=answer, view=view)  # fmt: skip
             finally:
                 session.close()
     raise typer.Exit(code)

@@ -15,6 +15,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from protocols.schema import ProtocolError
+from runner.cli import live as view
 from runner.cli.run import (
     EXIT_INCOMPLETE,
     _default_jobs,
@@ -63,8 +64,15 @@ def resume(
     ),
     netft_port: int | None = typer.Option(None, "--netft-port", help="The box's RDT port, if it changed."),
     netft_http_port: int | None = typer.Option(None, "--netft-http-port", help="The box's HTTP port, if it changed."),
+    live: bool = view.LIVE,
+    live_port: int = view.LIVE_PORT,
+    live_host: str = view.LIVE_HOST,
+    live_rate: float = view.LIVE_RATE,
+    panel: bool = view.PANEL,
 ) -> None:
     """Run the trials of DIR that did not finish, after checking the protocol hash and the driver kind."""
+    view_opts = view.LiveOptions(live, live_host, live_port, live_rate, panel)
+    view.check_live(view_opts)
     with console_logging():
         try:
             session = read_session(directory)
@@ -86,13 +94,13 @@ def resume(
         except SessionError as exc:
             fail(str(exc))
         try:
-            code = _resume_locked(session, protocol, spec, yes=yes, jobs=jobs or _default_jobs())
+            code = _resume_locked(session, protocol, spec, yes=yes, jobs=jobs or _default_jobs(), view_opts=view_opts)
         finally:
             session.close()
     raise typer.Exit(code)
 
 
-def _resume_locked(session: Session, protocol, spec, *, yes: bool, jobs: int) -> int:
+def _resume_locked(session: Session, protocol, spec, *, yes: bool, jobs: int, view_opts: view.LiveOptions) -> int:
     for tid in reconcile(session):
         console.print(f"{tid}: its log finished before the process died; journaled as finished")
     trials = pending_trials(session, protocol)
@@ -102,15 +110,15 @@ def _resume_locked(session: Session, protocol, spec, *, yes: bool, jobs: int) ->
     states = session.states()
     console.print(f"resuming {session.directory}: {len(trials)} of {len(session.trial_ids)} trial(s) left ("
                   + ", ".join(f"{t.trial_id} {states[t.trial_id].state}" for t in trials) + ")")  # fmt: skip
-    checked_plan(protocol, trials, spec)
+    plan = checked_plan(protocol, trials, spec)
     text = plan_prompt(len(trials), spec, session.directory)
     answer = confirm_plan(text, yes)
     if not answer.yes:
         console.print(f"not confirmed ({answer.note}): nothing was started")
         return EXIT_INCOMPLETE
-    with Interrupts() as irq:
+    with view.open_view(view_opts, protocol, trials, view.plan_estimates(plan)) as shown, Interrupts() as irq:
         return execute(session, protocol, trials, spec, irq, yes=yes, jobs=jobs, command="resume",
-                       plan_text=text, plan_answer=answer)  # fmt: skip
+                       plan_text=text, plan_answer=answer, view=shown)  # fmt: skip
 
 
 def _status_rows(session: Session) -> list[dict]:
