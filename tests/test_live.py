@@ -402,3 +402,60 @@ def test_replay_live_refuses_what_is_not_a_trial_log(tmp_path):
     bad.write_bytes(b"not an mcap")
     result = CliRunner().invoke(app, ["replay-live", str(bad), "--no-wait"])
     assert result.exit_code == 2 and "not a readable MCAP log" in result.output and "Traceback" not in result.output
+
+
+# The terminal panel -------------------------------------------------------------------------------
+
+
+def _run_in_pty(args: list[str], cols: int = 100, rows: int = 40, timeout_s: float = 120.0) -> tuple[int, str, float]:
+    """`valve ARGS` on a real pseudo-terminal (stdin, stdout and stderr): (exit code, all it wrote, wall s)."""
+    import os
+    import pty
+    import struct
+    import termios
+    from fcntl import ioctl
+
+    master, slave = pty.openpty()
+    ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", rows, cols, 0, 0))
+    env = {**os.environ, "TERM": "xterm-256color", "COLUMNS": str(cols), "LINES": str(rows)}
+    env.pop("NO_COLOR", None)
+    t0 = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-c", "from runner.cli import main; main()", *args], cwd=ROOT,
+                            stdin=slave, stdout=slave, stderr=slave, env=env, close_fds=True)  # fmt: skip
+    os.close(slave)
+    chunks: list[bytes] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # EIO: the process closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    code = proc.wait(10.0)
+    os.close(master)
+    return code, b"".join(chunks).decode("utf-8", "replace"), time.monotonic() - t0
+
+
+def test_the_panel_shows_on_a_terminal_and_piped_output_stays_one_line_per_trial(tmp_path):
+    args = ["run", str(PROTOCOL), "--sim", "--realtime", "--yes", *SHORT]
+    code, screen, wall_s = _run_in_pty([*args, "--out", str(tmp_path / "tty")])
+    assert code == 0, screen
+    raw, screen = screen, re.sub(r"\x1b\[[0-9;]*m", "", screen)  # the text without its colours
+    # the panel: the trial, k of N, its phase, the angles, the loop, the last event
+    assert "trial A_tx+0_ty-15_r0 (1 of 1)" in screen and "phase correct" in screen
+    assert re.search(r"θx / θy +[+-]\d+\.\d{3}° / [+-]\d+\.\d{3}°", screen)
+    assert re.search(r"loop +\d+ overrun\(s\) in \d+ ticks", screen) and "last event" in screen
+    # redrawn in place (cursor up, erase line), at most 10 times a second
+    assert "\x1b[1A" in raw and "\x1b[2K" in raw
+    frames = screen.count("last event")
+    assert 3 <= frames <= 10 * wall_s + 3
+    # the session's own lines are there as well, above the panel
+    assert "A_tx+0_ty-15_r0 finished" in screen
+    piped = _valve(*args, "--out", str(tmp_path / "pipe"))
+    out = piped.communicate(timeout=120)[0]
+    assert piped.returncode == 0, out
+    assert "θx / θy" not in out and "\x1b[" not in out
+    assert [line.split()[0] for line in out.splitlines() if "A_tx+0_ty-15_r0" in line and "│" not in line] == [
+        "▶", "A_tx+0_ty-15_r0"]  # fmt: skip  (the start line and the end line, as before the panel)

@@ -119,6 +119,11 @@ class View:
     def read_line(self, inner: Callable[[str], str]) -> Callable[[str], str]:
         return inner if self.panel is None else self.panel.wrap_prompt(inner)
 
+    def session_ended(self) -> None:
+        """Before the end table: the panel goes (its trials' lines stay above it)."""
+        if self.panel is not None:
+            self.panel.stop(clear=True)
+
 
 class _LiveOperator:
     """Prompts between trials on /events as they are asked and answered (the grasp prompt is the trial's
@@ -164,7 +169,7 @@ def open_view(
         url = (lambda: f"{server.url} ({server.clients} client(s))") if server is not None else None
         panel = TerminalPanel(feed.stats, total=len(trials), estimates_s=estimates_s,
                               threshold_nm=protocol.controller.stop.torque_radius_nm, title=protocol.name,
-                              live_url=url)  # fmt: skip
+                              live_url=url, console=console)  # fmt: skip
         feed.sinks.append(panel)
     if server is not None:
         feed.sinks.append(server)
@@ -175,7 +180,7 @@ def open_view(
         yield view
     finally:
         if panel is not None:
-            panel.stop()
+            panel.stop(clear=True)
         feed.close()
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import shutil
 import sys
 import threading
 import time
@@ -80,10 +81,12 @@ class TerminalPanel:
         self.last_event = ""
         self._state: bytes | None = None  # the newest /controller/state, decoded when drawn
         self._lock = threading.Lock()
-        self.console = console or Console()  # its own, at the terminal's real width (ui.console is ≥ 120)
-        self._live = Live(console=self.console, get_renderable=self.render, transient=False,
-                          refresh_per_second=min(refresh_hz, MAX_REFRESH_HZ), redirect_stdout=True,
-                          redirect_stderr=True)  # fmt: skip
+        # The CLI's own console: what the session prints through it goes above the panel (rich positions
+        # it); a second Console would write past the panel and break its redraws.
+        self.console = console or Console()
+        self._width: int | None = None
+        self._refresh_hz = min(refresh_hz, MAX_REFRESH_HZ)
+        self._live: Live | None = None
 
     # -- the session's side (main thread) -----------------------------------------------------
     def trial_started(self, trial_id: str, attempt: int) -> None:
@@ -97,19 +100,37 @@ class TerminalPanel:
             self.done.append(trial_id)
 
     def start(self) -> None:
-        self._live.start()
+        # At the terminal's real width while the panel shows (ui.console is at least 120 wide, for pipes):
+        # a line wider than the terminal wraps, and the redraw would no longer know the panel's height.
+        if self._live is not None:
+            return
+        self._width = self.console.width
+        self.console.width = shutil.get_terminal_size((self._width, 24)).columns
+        # A new Live each time: a restarted one would move up by its last frame's height, over the prompt.
+        self._live = Live(console=self.console, get_renderable=self.render, transient=False,
+                          refresh_per_second=self._refresh_hz, redirect_stdout=True, redirect_stderr=True)  # fmt: skip
+        self._live.start(refresh=True)
 
-    def stop(self) -> None:
+    def stop(self, *, clear: bool = False) -> None:
+        """Stop redrawing; the last frame stays on the screen, or is erased with `clear`."""
+        if self._live is None:
+            return
+        self._live.transient = clear
         self._live.stop()
+        self._live = None
+        if self._width is not None:
+            self.console.width, self._width = self._width, None
 
     @contextlib.contextmanager
     def paused(self) -> Iterator[None]:
-        """No redraws while an operator prompt waits for its line."""
-        self._live.stop()
+        """No redraws while an operator prompt waits for its line (the panel's last frame stays above it)."""
+        running = self._live is not None
+        self.stop()
         try:
             yield
         finally:
-            self._live.start()
+            if running:
+                self.start()
 
     def wrap_prompt(self, read_line: Callable[[str], str]) -> Callable[[str], str]:
         def read(prompt: str) -> str:
@@ -132,7 +153,7 @@ class TerminalPanel:
         pass
 
     def close(self) -> None:
-        self._live.stop()
+        self.stop(clear=True)
 
     # -- drawing (rich's refresh thread) ------------------------------------------------------
     def remaining_s(self, elapsed_trial_s: float) -> tuple[float, float]:
@@ -162,9 +183,10 @@ class TerminalPanel:
         thr = self.threshold_nm
         below = isinstance(radius, float) and thr > 0 and radius < thr
         mark = "[green]below[/]" if below else ("[yellow]above[/]" if thr > 0 and radius is not None else "")
+        versus = f"vs {thr:g} {mark}" if thr > 0 else "(no stop threshold)"
         grid.add_row(
             "θx / θy", f"{_fmt(state.get('tilt_x_deg'), '+.3f', '°')} / {_fmt(state.get('tilt_y_deg'), '+.3f', '°')}",
-            Text.from_markup(f"‖τ_xy‖ {_fmt(radius, '.4f')} N·m vs {thr:g} {mark}"),
+            Text.from_markup(f"‖τ_xy‖ {_fmt(radius, '.4f')} N·m {versus}"),
             f"β {_fmt(state.get('beta'), '.4g')} rad/(N·m·s)",
         )  # fmt: skip
         grid.add_row(

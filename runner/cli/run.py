@@ -306,6 +306,7 @@ def execute(
             )
             outcome = runner.run(trials, command=command)
     except KeyboardInterrupt:  # a second signal, or one while the devices connected or closed
+        view.session_ended()
         if journal.entries()[-1].get("state") != SESSION_STOPPED:
             journal.append("", SESSION_STOPPED, irq.reason() or "interrupted", interrupted=True)
         console.print(
@@ -314,6 +315,7 @@ def execute(
             soft_wrap=True,
         )
         return irq.exit_code
+    view.session_ended()
     return _report(session, trials, outcome, irq, time.perf_counter() - wall0)
 
 
