@@ -13,6 +13,9 @@ Figures and targets (`TARGETS`):
   as a fraction of the period, overruns. As `valve run` runs it: the loop thread and the reader's
   receiver under SCHED_FIFO when permitted (drivers/rt.py). Beside it, the 1 kHz loop with another
   process busy on a core (_loaded), and both under the default scheduler (_default_sched);
+- loop_100hz_live: the 100 Hz loop again with `valve run --live`'s tee, the Foxglove server on 127.0.0.1 and a
+  client in another process subscribed to every channel; `..._delta_frac` is its p99 minus the plain loop's,
+  measured right after it in the same run (skipped without the `live` extra);
 - netft_7khz_lost: records lost by the reader at 7 kHz (runner.bench.netft, when it is there);
 - dryrun_speed_factor: simulated seconds per wall second of `valve run protocols/paper-hardware.toml
   --sim` in a child process (the 18-trial grid, two trial processes, every log written);
@@ -54,9 +57,12 @@ TARGETS: dict[str, tuple[str, float]] = {
     "dryrun_speed_factor": (">=", 300.0),
     "mcap_write_msgs_per_s": (">=", 100_000.0),
     "analysis_msgs_per_s": (">=", 200_000.0),
+    # the 100 Hz loop with --live and a client subscribed to every channel, against the same loop without it
+    "loop_100hz_live_period_error_p99_delta_frac": ("<=", 0.01),
 }
 # The wall-clock loops a full run measures (loop_{name}_* keys; the quick run skips the inline writer).
-LOOP_NAMES = ("100hz", "1khz", "1khz_loaded", "1khz_default_sched", "1khz_default_sched_loaded", "1khz_inline_writer")
+LOOP_NAMES = ("100hz", "1khz", "1khz_loaded", "1khz_default_sched", "1khz_default_sched_loaded", "1khz_inline_writer",
+              "100hz_live")  # fmt: skip
 # Every key that must be present and finite in a run (the peers' keys come and go with their packages).
 REQUIRED_KEYS: tuple[str, ...] = (
     "control_step_us_median", "control_step_us_p99",
@@ -578,6 +584,7 @@ def bench_loop(
     loaded: bool = False,
     name: str | None = None,
     box: dict[str, Any] | None = None,
+    tap: Callable[[Any, dict[str, object]], None] | None = None,
 ) -> dict[str, float]:
     """One trial of the paper grid (correction of `duration_s`) on the wall clock, as `valve run` runs it on
     the hardware: simulated arm, the reader on a 7 kHz simulated box in another process, every sample and
@@ -585,6 +592,7 @@ def bench_loop(
     the loop thread and the reader's receiver under SCHED_FIFO (drivers/rt.py), when permitted. `loaded`:
     another process keeps a core busy meanwhile. The arm starts at the pre-grasp pose. `box`: a running
     `netft_box()`'s ports, to share one box between loops (each loop's reader starts its own stream).
+    `tap(log, meta)`: called once the log is open, as `valve run --live` tees it (bench_loop_live).
     Keys are loop_{name}_*; name defaults to "100hz" / "1khz"."""
     from drivers.clock import MonotonicClock
     from drivers.netft import NetFTReader
@@ -610,8 +618,11 @@ def bench_loop(
                              stale_after_s=max(protocol.safety.sensor_stale_s, 1.5 / rate_hz),
                              rt_priority=PRIORITY_SENSOR if rt_priority else None)  # fmt: skip
         with reader:
-            log = open_trial_log(path, writer=writer, trial_meta=trial_meta(protocol, trial, "sim"),
-                                 protocol_json=protocol.to_json(), protocol_sha256=protocol.sha256())  # fmt: skip
+            meta = trial_meta(protocol, trial, "sim")
+            log = open_trial_log(path, writer=writer, trial_meta=meta, protocol_json=protocol.to_json(),
+                                 protocol_sha256=protocol.sha256())  # fmt: skip
+            if tap is not None:
+                tap(log, meta)
             setup = TrialSetup(protocol, trial, devices.arm, reader, clock, log, t_valve, sensor_mount(protocol))
             with wall_clock_loop(rt_priority) as granted:
                 result = run_trial(setup)
@@ -638,6 +649,67 @@ def bench_loop(
         f"loop_{name}_wall_s": result.wall_s,
         f"loop_{name}_steal_s": steal_s() - steal0,  # the host's, not ours: see steal_s()
     }
+
+
+# The loop with the live view ----------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def live_subscriber(url: str) -> Iterator[dict[str, Any]]:
+    """A Foxglove WebSocket client in another process (as a viewer would be), subscribed to every channel
+    of the server at `url`; yields a dict that gets {"messages": {topic: n}} once it has stopped."""
+    proc = subprocess.Popen([sys.executable, "-m", "runner.live.client", url], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, cwd=ROOT, env=_child_env(), text=True,
+                            start_new_session=True)  # fmt: skip
+    assert proc.stdout is not None and proc.stdin is not None
+    out: dict[str, Any] = {}
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], 30.0)
+        line = proc.stdout.readline() if ready else ""
+        if not line:
+            raise RuntimeError(f"the live client did not subscribe (exit {proc.poll()})")
+        out.update(json.loads(line))
+        yield out
+    finally:
+        with contextlib.suppress(OSError):
+            proc.stdin.close()
+        try:
+            tail = proc.stdout.read()
+            proc.wait(10.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            tail = ""
+        with contextlib.suppress(ValueError, IndexError):
+            out.update(json.loads(tail.strip().splitlines()[-1]))
+
+
+def bench_loop_live(duration_s: float, work: Path, *, box: dict[str, Any] | None = None) -> dict[str, Any]:
+    """bench_loop(100, ...) as `valve run --live` runs it: the log teed into the live feed, the Foxglove server
+    on 127.0.0.1, and one client in another process subscribed to every channel (reading all it gets).
+    Keys loop_100hz_live_*, and what the client received and the feed dropped."""
+    from runner.live.feed import PRIORITY_PUBLISHER, LiveFeed
+    from runner.live.server import FoxgloveProcessSink
+
+    sink = FoxgloveProcessSink(port=0)  # as valve run --live runs it
+    feed = LiveFeed([sink], rt_priority=PRIORITY_PUBLISHER)  # as valve run runs it (the loop is real-time)
+    with live_subscriber(sink.url) as client:
+        out = bench_loop(100, duration_s, work, name="100hz_live", box=box, tap=feed.attach)
+        time.sleep(0.2)  # what is still queued reaches the client before it stops
+    feed.close()
+    out["loop_100hz_live_client_messages"] = sum(client.get("messages", {}).values())
+    out["loop_100hz_live_channels_subscribed"] = len(client.get("subscribed", []))
+    out["loop_100hz_live_feed_sent"] = sum(feed.stats.sent.values())
+    out["loop_100hz_live_feed_dropped"] = feed.stats.dropped
+    out["loop_100hz_live_publisher_rt_granted"] = bool(feed.rt_granted)
+    return out
+
+
+def _live_delta(out: dict[str, Any]) -> None:
+    """loop_100hz_live_period_error_p99_delta_frac: the live loop's p99 minus the plain one's, same run."""
+    live, plain = out.get("loop_100hz_live_period_error_p99_frac"), out.get("loop_100hz_period_error_p99_frac")
+    if isinstance(live, float) and isinstance(plain, float):
+        out["loop_100hz_live_period_error_p99_delta_frac"] = live - plain
 
 
 # The Net F/T reader, and the NetFT package beside it ----------------------------------------------
@@ -763,6 +835,8 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
             for rate in (100, 1000):
                 say(f"{rate} Hz loop on the wall clock with the 7 kHz box, as valve run runs it")
                 out.update(bench_loop(rate, loop_s, work, box=box))
+                if rate == 100:
+                    _bench_live(out, loop_s, work, box, say)
             say("1 kHz loop with another process keeping a core busy")
             out.update(bench_loop(1000, side_s, work, loaded=True, name="1khz_loaded", box=box))
             say("1 kHz loop under the default scheduler (--no-rt-priority), idle and loaded")
@@ -787,6 +861,19 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
     out["machine"]["reference_ms_end"] = reference_ms()  # the host may have changed meanwhile
     out["bench_wall_s"] = time.perf_counter() - t_start
     return out
+
+
+def _bench_live(out: dict[str, Any], loop_s: float, work: Path, box: dict[str, Any], say: Progress) -> None:
+    """The 100 Hz loop again with --live, right after the plain one (skipped without the live extra)."""
+    try:
+        import foxglove  # noqa: F401
+        import websockets  # noqa: F401
+    except ImportError as exc:
+        out["skipped"]["live"] = f"the live extra is not installed (pip install -e '.[live]'): {exc}"
+        return
+    say("100 Hz loop with --live and a client subscribed to every channel")
+    out.update(bench_loop_live(loop_s, work, box=box))
+    _live_delta(out)
 
 
 def _met(value: Any, op: str, target: float) -> bool | None:

@@ -19,6 +19,7 @@ _ROWS: tuple[tuple[str, str, str], ...] = (
     ("kinematics_us", "kinematics FK + J (ours, scalars), µs", ".1f"),
     ("pinocchio_kinematics_us", "kinematics FK + J (Pinocchio), µs", ".1f"),
     ("loop_100hz_period_error", "100 Hz loop |period error| / period", ".4f"),
+    ("loop_100hz_live_period_error", "100 Hz loop with --live, a client on every channel", ".4f"),
     ("loop_1khz_period_error", "1 kHz loop |period error| / period", ".4f"),
     ("loop_1khz_loaded_period_error", "1 kHz loop, another process busy on a core", ".4f"),
     ("loop_1khz_default_sched_period_error", "1 kHz loop, default scheduler", ".4f"),

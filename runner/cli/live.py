@@ -27,8 +27,16 @@ from runner.cli.panel import TerminalPanel, stdout_is_terminal
 from runner.cli.ui import console, error
 from runner.lab.operator import GRASP, Answer, Operator
 from runner.lab.session import SessionObserver
-from runner.live.feed import DEFAULT_RATE_HZ, TRIAL_TOPIC, LiveFeed
-from runner.live.server import DEFAULT_HOST, DEFAULT_PORT, FoxgloveSink, LiveUnavailable, is_loopback, require_sdk
+from runner.live.feed import DEFAULT_RATE_HZ, PRIORITY_PUBLISHER, TRIAL_TOPIC, LiveFeed
+from runner.live.server import (
+    DEFAULT_HOST,
+    DEFAULT_PORT,
+    FoxgloveProcessSink,
+    FoxgloveSink,
+    LiveUnavailable,
+    is_loopback,
+    require_sdk,
+)
 from runner.trial.phases import FINISHED, TrialResult
 
 EXIT_BAD_INPUT, EXIT_INTERRUPTED = 2, 130
@@ -76,7 +84,7 @@ class View:
     """What `execute` hooks into the session: the trial logs' tee, the observer, the operator, the prompts."""
 
     feed: LiveFeed | None = None
-    server: FoxgloveSink | None = None
+    server: FoxgloveProcessSink | None = None
     panel: TerminalPanel | None = None
     _total: int = 0
     _count: list[int] = field(default_factory=lambda: [0])
@@ -148,9 +156,10 @@ def plan_estimates(plan: Any) -> dict[str, float]:
 
 @contextlib.contextmanager
 def open_view(
-    opts: LiveOptions, protocol: Protocol, trials: list[Trial], estimates_s: dict[str, float]
+    opts: LiveOptions, protocol: Protocol, trials: list[Trial], estimates_s: dict[str, float], *, rt_priority: bool
 ) -> Iterator[View]:
-    """The feed with its sinks for a session of `trials` (none when there is nothing to show)."""
+    """The feed with its sinks for a session of `trials` (none when there is nothing to show). rt_priority:
+    the session's loop may run real-time (RigSpec.rt_priority), and so the publisher just below it."""
     panel_on = opts.panel and stdout_is_terminal()
     if not (opts.live or panel_on):
         yield View()
@@ -158,12 +167,12 @@ def open_view(
     server = None
     if opts.live:
         try:
-            server = FoxgloveSink(host=opts.host, port=opts.port)
+            server = FoxgloveProcessSink(host=opts.host, port=opts.port)  # the loop's process never runs it
         except LiveUnavailable as exc:
             _fail(str(exc))
         console.print(f"live: {server.url} (Foxglove or Lichtblick: open a connection, Foxglove WebSocket; "
                       "docs/live.md)", highlight=False, soft_wrap=True)  # fmt: skip
-    feed = LiveFeed([], rate_hz=opts.rate_hz)
+    feed = LiveFeed([], rate_hz=opts.rate_hz, rt_priority=PRIORITY_PUBLISHER if rt_priority else None)
     panel = None
     if panel_on:
         url = (lambda: f"{server.url} ({server.clients} client(s))") if server is not None else None

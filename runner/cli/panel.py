@@ -1,8 +1,9 @@
 """The terminal panel of `valve run` / `valve resume` on a terminal: the running trial at a glance.
 
-A rich `Live` display redrawn at most REFRESH_HZ times a second (≤ 10) by rich's own thread, from what the
-live feed (runner.live.feed) hands its sinks: the panel is one more sink, so it costs the loop nothing the
-feed does not already cost. Plain ANSI on the normal screen (no alternate screen, no mouse): it works over
+A rich `Live` display redrawn at most REFRESH_HZ times a second (≤ 10), from what the live feed
+(runner.live.feed) hands its sinks: the panel is one more sink, and it is drawn by the feed's publisher
+thread (`tick`), not by a refresh thread of rich's own, which would hold the GIL at normal priority
+beside a real-time loop (drivers/rt.py). Plain ANSI on the normal screen (no alternate screen, no mouse): it works over
 SSH and in tmux, and the session's own lines (one per trial start and end) scroll above it. During an
 operator prompt the panel stops, so the prompt and the answer are plain lines; it starts again after.
 Only on a terminal: when stdout is a pipe or a file there is no panel and the output stays as it is.
@@ -85,7 +86,8 @@ class TerminalPanel:
         # it); a second Console would write past the panel and break its redraws.
         self.console = console or Console()
         self._width: int | None = None
-        self._refresh_hz = min(refresh_hz, MAX_REFRESH_HZ)
+        self._refresh_ns = round(1e9 / min(refresh_hz, MAX_REFRESH_HZ))
+        self._drawn_ns = 0
         self._live: Live | None = None
 
     # -- the session's side (main thread) -----------------------------------------------------
@@ -107,8 +109,8 @@ class TerminalPanel:
         self._width = self.console.width
         self.console.width = shutil.get_terminal_size((self._width, 24)).columns
         # A new Live each time: a restarted one would move up by its last frame's height, over the prompt.
-        self._live = Live(console=self.console, get_renderable=self.render, transient=False,
-                          refresh_per_second=self._refresh_hz, redirect_stdout=True, redirect_stderr=True)  # fmt: skip
+        self._live = Live(console=self.console, get_renderable=self.render, transient=False, auto_refresh=False,
+                          redirect_stdout=True, redirect_stderr=True)  # fmt: skip
         self._live.start(refresh=True)
 
     def stop(self, *, clear: bool = False) -> None:
@@ -150,7 +152,11 @@ class TerminalPanel:
             self.last_event = f"[{ev.get('kind', '')}] {ev.get('text', '')}"
 
     def tick(self) -> None:
-        pass
+        """A redraw, at most every 1/refresh_hz (the feed calls this every wake)."""
+        live, now = self._live, time.monotonic_ns()
+        if live is not None and now - self._drawn_ns >= self._refresh_ns:
+            self._drawn_ns = now
+            live.refresh()  # under the Live's lock: a stop() from the main thread waits for it
 
     def close(self) -> None:
         self.stop(clear=True)

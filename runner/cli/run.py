@@ -407,7 +407,8 @@ def run(
         answer = confirm_plan(text, yes)
         if not answer.yes:
             fail(f"not confirmed ({answer.note}): nothing was started", EXIT_INCOMPLETE)
-        with open_view(view_opts, protocol, trials, plan_estimates(plan)) as view, Interrupts() as irq:
+        shown = open_view(view_opts, protocol, trials, plan_estimates(plan), rt_priority=spec.rt_priority)
+        with shown as view, Interrupts() as irq:
             try:
                 session = create_session(out, protocol, trials, spec, limit=limit)
             except (SessionError, OSError) as exc:

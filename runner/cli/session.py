@@ -116,9 +116,10 @@ def _resume_locked(session: Session, protocol, spec, *, yes: bool, jobs: int, vi
     if not answer.yes:
         console.print(f"not confirmed ({answer.note}): nothing was started")
         return EXIT_INCOMPLETE
-    with view.open_view(view_opts, protocol, trials, view.plan_estimates(plan)) as shown, Interrupts() as irq:
+    shown = view.open_view(view_opts, protocol, trials, view.plan_estimates(plan), rt_priority=spec.rt_priority)
+    with shown as live_view, Interrupts() as irq:
         return execute(session, protocol, trials, spec, irq, yes=yes, jobs=jobs, command="resume",
-                       plan_text=text, plan_answer=answer, view=shown)  # fmt: skip
+                       plan_text=text, plan_answer=answer, view=live_view)  # fmt: skip
 
 
 def _status_rows(session: Session) -> list[dict]:

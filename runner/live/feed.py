@@ -1,20 +1,29 @@
 """The live feed: what a trial logs, offered to the live view without ever making the loop wait.
 
 The loop's side is `LiveFeed.offer(topic, log_time_ns, data)`, the log writer's tap (runner.log.writer): the
-message's encoded bytes (the log's own) go on a bounded queue, and when the queue is full the message is
-dropped and counted. Nothing else happens in the loop's thread. A publisher thread wakes every `wake_s`,
-drains the queue, keeps the counts the terminal panel shows (overruns, sensor rate and loss; these see every
-message), decimates each channel and hands what passes to the sinks (the Foxglove server, the panel) in
-time order. A sink that is slow or stuck holds up this thread only: the queue then fills and drops.
+message's encoded bytes (the log's own) go on its channel's bounded queue, and when that is full the message
+is dropped and counted. Nothing else happens in the loop's thread. A publisher thread wakes every `wake_s`,
+drains the queues, keeps the counts the terminal panel shows (overruns, sensor rate and loss: these see
+every message), decimates each channel and hands what passes to the sinks (the Foxglove server, the panel),
+each channel in time order. A sink that is slow or stuck holds up this thread only: the queues then fill
+and drop.
 
 Decimation, per channel, at most `rate_hz` messages per second:
-- data channels: a message is sent when 1/rate_hz has passed since the last one sent (the first after each
-  interval, so what is sent is exactly what was logged, in order);
-- /events and /trial: every message is sent unless `rate_hz` of them went out in the last second (events
-  come in small bursts, a phase change, a prompt, and each one matters).
-The time is the wall clock at the drain (`clock="wall"`: a run, on either clock, never sends a client more
-than rate_hz a second), or the message's log time (`clock="log"`: `valve replay-live`, which paces the log
-itself; at --speed X a client gets up to X·rate_hz a second).
+- data channels, `clock="wall"` (a run, on either clock): the time is the wall clock at the drain, so a
+  client never gets more than rate_hz a second; of what a channel queued since the last drain, the newest
+  message goes when 1/rate_hz has passed since the channel last sent (a live view wants the latest);
+- data channels, `clock="log"` (`valve replay-live`, which paces the log itself): each message on its own
+  log time, the first after each interval (at --speed X a client gets up to X·rate_hz a second);
+- /events and /trial: every message goes, unless rate_hz of them went out in the last second (events come
+  in small bursts, a phase change, a prompt, and each one matters).
+What is sent is always a message of the log, byte for byte, at its log time.
+
+The publisher runs under SCHED_FIFO just below the trial's loop (`rt_priority`, when permitted, as the
+loop is): the ladder of drivers/rt.py ranks threads for the CPU, not for the GIL, and a normal-priority
+thread of the loop's process that is descheduled while it holds the GIL (a busy machine) would stall the
+real-time loop until it ran again. Under SCHED_FIFO it is not descheduled for normal processes, and it
+hands the GIL over within the switch interval (0.5 ms in a wall-clock trial) when the loop wakes; its work
+per wake is per channel, not per message, so that hand-over is rarely needed.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ from typing import Protocol
 
 import orjson
 
+from drivers import rt
 from protocols import record
 
 _log = logging.getLogger(__name__)
@@ -37,7 +47,8 @@ _log = logging.getLogger(__name__)
 TRIAL_TOPIC = "/trial"  # the current trial's metadata (the log's "trial" record), latched by the server
 DEFAULT_RATE_HZ = 50.0
 DEFAULT_QUEUE = 1 << 14  # messages: ~2 s of a 1 kHz loop with a 7 kHz sensor, should the publisher stall
-WAKE_S = 0.01
+WAKE_S = 0.02  # the publisher's period: 1/DEFAULT_RATE_HZ (fewer wakes, fewer GIL hand-overs with the loop)
+PRIORITY_PUBLISHER = rt.PRIORITY_LOOP - 10  # below the loop, which preempts it for the CPU (drivers/rt.py)
 _UNDECIMATED = (record.EVENTS, TRIAL_TOPIC)  # rate-limited by a window, not an interval
 _OVERRUN_TRUE = b'"overrun":true'  # orjson's compact form, as the log writes it
 _RDT_SEQUENCE = b'"rdt_sequence":'
@@ -165,6 +176,7 @@ class LiveFeed:
         queue_size: int = DEFAULT_QUEUE,
         clock: str = "wall",
         wake_s: float = WAKE_S,
+        rt_priority: int | None = None,
     ) -> None:
         if clock not in ("wall", "log"):
             raise ValueError(f"clock must be 'wall' or 'log', got {clock!r}")
@@ -172,9 +184,13 @@ class LiveFeed:
         self.decimator = Decimator(rate_hz)
         self.stats = FeedStats()
         self.queue_size = queue_size
-        self._queue: collections.deque[tuple[str, int, bytes]] = collections.deque()
+        # One bounded queue per channel, so that the drain works per channel, not per message (the 7 kHz
+        # sensor's 70 samples a 10 ms batch cost two reads); in the order their channels first appeared.
+        self._queues: dict[str, collections.deque[tuple[int, bytes]]] = {}
         self._by_log_time = clock == "log"
-        self._wake_s = wake_s
+        self._wake_s = min(wake_s, 1.0 / rate_hz)  # a faster rate needs a drain at least as often
+        self._rt_priority = rt_priority
+        self.rt_granted: bool | None = None  # the publisher under SCHED_FIFO (None: not asked for)
         self._stop = threading.Event()
         self._lock = threading.Lock()  # one drain at a time (the thread's, or close()'s last one)
         self._thread = threading.Thread(target=self._run, name="live-publisher", daemon=True)
@@ -182,16 +198,18 @@ class LiveFeed:
 
     # -- the loop's side ------------------------------------------------------------------------
     def offer(self, topic: str, log_time_ns: int, data: bytes) -> None:
-        """Queue one message for the live view, or drop it when the queue is full. Never blocks."""
-        q = self._queue
+        """Queue one message for the live view, or drop it when its channel's queue is full. Never blocks."""
+        q = self._queues.get(topic)
+        if q is None:
+            q = self._queues.setdefault(topic, collections.deque())
         if len(q) < self.queue_size:
-            q.append((topic, log_time_ns, data))
+            q.append((log_time_ns, data))
         else:
             self.stats.dropped += 1
 
     @property
     def pending(self) -> int:
-        return len(self._queue)
+        return sum(len(q) for q in list(self._queues.values()))
 
     # -- what the session adds ------------------------------------------------------------------
     def attach(self, log: object, meta: dict[str, object]) -> None:
@@ -207,6 +225,8 @@ class LiveFeed:
 
     # -- the publisher thread -------------------------------------------------------------------
     def _run(self) -> None:
+        if self._rt_priority is not None:
+            self.rt_granted = rt.make_current_thread_fifo(self._rt_priority)  # refused: as the loop was
         while not self._stop.wait(self._wake_s):
             try:
                 self._drain()
@@ -215,42 +235,47 @@ class LiveFeed:
 
     def _drain(self) -> None:
         with self._lock:
-            q, st, admit = self._queue, self.stats, self.decimator.admit
-            n = len(q)
-            if n:
-                now = time.monotonic_ns()
+            st, admit, now = self.stats, self.decimator.admit, time.monotonic_ns()
+            for topic, q in list(self._queues.items()):
+                n = len(q)
+                if not n:
+                    continue
                 batch = [q.popleft() for _ in range(n)]
                 st.offered += n
-                self._count(batch)
-                for topic, log_time_ns, data in batch:
-                    if not admit(topic, log_time_ns if self._by_log_time else now):
-                        st.decimated += 1
-                        continue
-                    st.sent[topic] = st.sent.get(topic, 0) + 1
-                    for sink in self.sinks:
-                        sink.publish(topic, log_time_ns, data)
+                self._count(topic, batch)
+                if self._by_log_time or topic in _UNDECIMATED:  # each message on its own time
+                    for log_time_ns, data in batch:
+                        if admit(topic, log_time_ns if self._by_log_time else now):
+                            self._send(topic, log_time_ns, data)
+                        else:
+                            st.decimated += 1
+                else:  # one time for the whole batch: at most its newest message goes
+                    if admit(topic, now):
+                        self._send(topic, *batch[-1])
+                        n -= 1
+                    st.decimated += n
             for sink in self.sinks:
                 sink.tick()
 
-    def _count(self, batch: list[tuple[str, int, bytes]]) -> None:
+    def _send(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        st = self.stats
+        st.sent[topic] = st.sent.get(topic, 0) + 1
+        for sink in self.sinks:
+            sink.publish(topic, log_time_ns, data)
+
+    def _count(self, topic: str, batch: list[tuple[int, bytes]]) -> None:
         """The panel's counts, over every message (byte searches; no decoding)."""
         st = self.stats
-        wrenches: list[tuple[int, bytes]] = []
-        for topic, log_time_ns, data in batch:
-            if topic == record.FT_WRENCH:
-                wrenches.append((log_time_ns, data))
-            elif topic == record.LOOP_TIMING:
-                st.ticks += 1
-                if _OVERRUN_TRUE in data:
-                    st.overruns += 1
-                t = _t_s(data)
-                if t is not None:
-                    st.last_t_s = t
-            elif topic == TRIAL_TOPIC:
-                st.new_trial()
-                wrenches.clear()
-        if wrenches:
-            self._count_wrenches(wrenches)
+        if topic == record.FT_WRENCH:
+            self._count_wrenches(batch)
+        elif topic == record.LOOP_TIMING:
+            st.ticks += len(batch)
+            st.overruns += sum(_OVERRUN_TRUE in data for _, data in batch)
+            t = _t_s(batch[-1][1])
+            if t is not None:
+                st.last_t_s = t
+        elif topic == TRIAL_TOPIC:
+            st.new_trial()
 
     def _count_wrenches(self, wrenches: list[tuple[int, bytes]]) -> None:
         """Loss from the gaps in rdt_sequence (only the batch's first and last are read), rate over ~1 s."""
