@@ -533,16 +533,24 @@ def netft_box(rate_hz: float = NETFT_RATE_HZ, **kw: Any) -> Iterator[dict[str, A
     """A simulated Net F/T box on 127.0.0.1 in a child process: yields {"port", "http_port"}; its "stats" and
     "error" are added when it has stopped."""
     args = {"rate_hz": float(rate_hz), "noise_force_n": 0.015, "noise_torque_nm": 0.0006, **kw}  # Mini40 noise
-    proc = subprocess.Popen([sys.executable, "-c", _BOX_SCRIPT, json.dumps(args)], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, cwd=ROOT, env=_child_env(), text=True,
-                            start_new_session=True)  # fmt: skip
+    with _json_child(["-c", _BOX_SCRIPT, json.dumps(args)], "the simulated Net F/T box") as info:
+        yield info
+
+
+@contextlib.contextmanager
+def _json_child(argv: list[str], what: str) -> Iterator[dict[str, Any]]:
+    """`python ARGV` in its own session, answering on stdout with one JSON line when it is ready (yielded as a
+    dict) and one when its stdin closes (added to that dict)."""
+    proc = subprocess.Popen([sys.executable, *argv], stdin=subprocess.PIPE, stdout=subprocess.PIPE, cwd=ROOT,
+                            env=_child_env(), text=True, start_new_session=True)  # fmt: skip
     assert proc.stdout is not None and proc.stdin is not None
+    info: dict[str, Any] = {}
     try:
         ready, _, _ = select.select([proc.stdout], [], [], 30.0)
         line = proc.stdout.readline() if ready else ""
         if not line:
-            raise RuntimeError(f"the simulated Net F/T box did not start (exit {proc.poll()})")
-        info: dict[str, Any] = json.loads(line)
+            raise RuntimeError(f"{what} did not start (exit {proc.poll()})")
+        info.update(json.loads(line))
         yield info
     finally:
         with contextlib.suppress(OSError):
@@ -554,7 +562,7 @@ def netft_box(rate_hz: float = NETFT_RATE_HZ, **kw: Any) -> Iterator[dict[str, A
             proc.kill()
             proc.wait()
             tail = ""
-        with contextlib.suppress(NameError, ValueError):
+        with contextlib.suppress(ValueError):
             if tail.strip():
                 info.update(json.loads(tail.strip().splitlines()[-1]))
 
@@ -657,31 +665,10 @@ def bench_loop(
 @contextlib.contextmanager
 def live_subscriber(url: str) -> Iterator[dict[str, Any]]:
     """A Foxglove WebSocket client in another process (as a viewer would be), subscribed to every channel
-    of the server at `url`; yields a dict that gets {"messages": {topic: n}} once it has stopped."""
-    proc = subprocess.Popen([sys.executable, "-m", "runner.live.client", url], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, cwd=ROOT, env=_child_env(), text=True,
-                            start_new_session=True)  # fmt: skip
-    assert proc.stdout is not None and proc.stdin is not None
-    out: dict[str, Any] = {}
-    try:
-        ready, _, _ = select.select([proc.stdout], [], [], 30.0)
-        line = proc.stdout.readline() if ready else ""
-        if not line:
-            raise RuntimeError(f"the live client did not subscribe (exit {proc.poll()})")
-        out.update(json.loads(line))
-        yield out
-    finally:
-        with contextlib.suppress(OSError):
-            proc.stdin.close()
-        try:
-            tail = proc.stdout.read()
-            proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            tail = ""
-        with contextlib.suppress(ValueError, IndexError):
-            out.update(json.loads(tail.strip().splitlines()[-1]))
+    of the server at `url`: yields {"subscribed": [topic, ...]}, and {"messages": {topic: n}} is added once
+    it has stopped (runner.live.client)."""
+    with _json_child(["-m", "runner.live.client", url], "the live client") as info:
+        yield info
 
 
 def bench_loop_live(duration_s: float, work: Path, *, box: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -57,6 +57,10 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def ws_url(host: str, port: int) -> str:
+    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
+
+
 class _Listener:
     """The SDK's ServerListener: notes a subscription to /trial (handled in the publisher thread) and
     keeps the number of clients subscribed to anything."""
@@ -114,8 +118,7 @@ class FoxgloveSink:
 
     @property
     def url(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"ws://{host}:{self.port}"
+        return ws_url(self.host, self.port)
 
     @property
     def clients(self) -> int:
@@ -191,8 +194,7 @@ class FoxgloveProcessSink:
 
     @property
     def url(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"ws://{host}:{self.port}"
+        return ws_url(self.host, self.port)
 
     @property
     def clients(self) -> int:
