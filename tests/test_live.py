@@ -459,3 +459,43 @@ def test_the_panel_shows_on_a_terminal_and_piped_output_stays_one_line_per_trial
     assert "θx / θy" not in out and "\x1b[" not in out
     assert [line.split()[0] for line in out.splitlines() if "A_tx+0_ty-15_r0" in line and "│" not in line] == [
         "▶", "A_tx+0_ty-15_r0"]  # fmt: skip  (the start line and the end line, as before the panel)
+
+
+# The layout ---------------------------------------------------------------------------------------
+
+
+def test_the_layout_plots_fields_the_record_has():
+    """docs/foxglove/valve-layout.json: a layout Foxglove and Lichtblick import (their validateLayoutData:
+    configById, globalVariables, playbackConfig.speed; every panel of the mosaic configured), whose every
+    message path names a topic and a field of the record format (a number path is a reference line)."""
+    layout = json.loads((ROOT / "docs" / "foxglove" / "valve-layout.json").read_text(encoding="utf-8"))
+    assert isinstance(layout["configById"], dict) and isinstance(layout["globalVariables"], dict)
+    assert isinstance(layout["playbackConfig"]["speed"], float | int)
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else [*leaves(node["first"]), *leaves(node["second"])]
+
+    panels = leaves(layout["layout"])
+    assert sorted(panels) == sorted(layout["configById"])
+    assert {p.split("!")[0] for p in panels} == {"Plot", "StateTransitions", "RawMessages"}
+    paths = []
+    for config in layout["configById"].values():
+        paths += [p["value"] for p in config.get("paths", [])]
+        paths += [config[k]["value"] for k in ("xAxisPath",) if k in config]
+        paths += [config["topicPath"]] if "topicPath" in config else []
+    fields = {t: set(topic.fields) for t, topic in record.TOPICS.items()}
+    for value in paths:
+        with contextlib.suppress(ValueError):
+            float(value)
+            continue  # a reference line
+        m = re.fullmatch(r"(/[a-z_/]+?)(?:\.([a-zA-Z_]+)(?:\[\d\])?)?", value)
+        assert m, value
+        topic, field = m.groups()
+        if topic == TRIAL_TOPIC:
+            continue
+        assert topic in fields, value
+        assert field is None or field in fields[topic], value
+    wanted = {"/controller/state.tau_x_nm", "/controller/state.tau_y_nm", "/controller/state.tilt_x_deg",
+              "/controller/state.tilt_y_deg", "/controller/state.V", "/controller/state.tau_radius_filtered_nm",
+              "/robot/joint_state.qd_rad_s[6]", "/events.text"}  # fmt: skip
+    assert wanted <= set(paths)
