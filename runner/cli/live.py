@@ -25,8 +25,9 @@ from protocols import record
 from protocols.schema import Protocol, Trial
 from runner.cli.panel import TerminalPanel, stdout_is_terminal
 from runner.cli.ui import console, error
+from runner.lab.devices import RigSpec
 from runner.lab.operator import GRASP, Answer, Operator
-from runner.lab.session import SessionObserver
+from runner.lab.session import SessionObserver, runs_in_pool
 from runner.live.feed import DEFAULT_RATE_HZ, PRIORITY_PUBLISHER, TRIAL_TOPIC, LiveFeed
 from runner.live.server import (
     DEFAULT_HOST,
@@ -156,11 +157,15 @@ def plan_estimates(plan: Any) -> dict[str, float]:
 
 @contextlib.contextmanager
 def open_view(
-    opts: LiveOptions, protocol: Protocol, trials: list[Trial], estimates_s: dict[str, float], *, rt_priority: bool
+    opts: LiveOptions, protocol: Protocol, trials: list[Trial], estimates_s: dict[str, float], *, spec: RigSpec,
+    jobs: int, unattended: bool,
 ) -> Iterator[View]:
-    """The feed with its sinks for a session of `trials` (none when there is nothing to show). rt_priority:
-    the session's loop may run real-time (RigSpec.rt_priority), and so the publisher just below it."""
-    panel_on = opts.panel and stdout_is_terminal()
+    """The feed with its sinks for a session of `trials` (none when there is nothing to show). The panel
+    needs the trials in this process: an unattended dry run that would use a pool keeps its pool (and its
+    lines) unless --live asks for the live view. The publisher runs just below the loop when the loop may
+    run real-time (spec.rt_priority)."""
+    pooled = runs_in_pool(spec, jobs, len(trials), unattended=unattended)
+    panel_on = opts.panel and stdout_is_terminal() and (opts.live or not pooled)
     if not (opts.live or panel_on):
         yield View()
         return
@@ -172,7 +177,7 @@ def open_view(
             _fail(str(exc))
         console.print(f"live: {server.url} (Foxglove or Lichtblick: open a connection, Foxglove WebSocket; "
                       "docs/live.md)", highlight=False, soft_wrap=True)  # fmt: skip
-    feed = LiveFeed([], rate_hz=opts.rate_hz, rt_priority=PRIORITY_PUBLISHER if rt_priority else None)
+    feed = LiveFeed([], rate_hz=opts.rate_hz, rt_priority=PRIORITY_PUBLISHER if spec.rt_priority else None)
     panel = None
     if panel_on:
         url = (lambda: f"{server.url} ({server.clients} client(s))") if server is not None else None

@@ -407,15 +407,17 @@ def run(
         answer = confirm_plan(text, yes)
         if not answer.yes:
             fail(f"not confirmed ({answer.note}): nothing was started", EXIT_INCOMPLETE)
-        shown = open_view(view_opts, protocol, trials, plan_estimates(plan), rt_priority=spec.rt_priority)
+        jobs = jobs or _default_jobs()
+        shown = open_view(view_opts, protocol, trials, plan_estimates(plan), spec=spec, jobs=jobs,
+                          unattended=yes and spec.driver == "sim")  # fmt: skip
         with shown as view, Interrupts() as irq:
             try:
                 session = create_session(out, protocol, trials, spec, limit=limit)
             except (SessionError, OSError) as exc:
                 fail(str(exc))
             try:
-                code = execute(session, protocol, trials, spec, irq, yes=yes, jobs=jobs or _default_jobs(),
-                               command="run", plan_text=text, plan_answer=answer, view=view)  # fmt: skip
+                code = execute(session, protocol, trials, spec, irq, yes=yes, jobs=jobs, command="run",
+                               plan_text=text, plan_answer=answer, view=view)  # fmt: skip
             finally:
                 session.close()
     raise typer.Exit(code)

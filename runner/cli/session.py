@@ -116,7 +116,8 @@ def _resume_locked(session: Session, protocol, spec, *, yes: bool, jobs: int, vi
     if not answer.yes:
         console.print(f"not confirmed ({answer.note}): nothing was started")
         return EXIT_INCOMPLETE
-    shown = view.open_view(view_opts, protocol, trials, view.plan_estimates(plan), rt_priority=spec.rt_priority)
+    shown = view.open_view(view_opts, protocol, trials, view.plan_estimates(plan), spec=spec, jobs=jobs,
+                           unattended=yes and spec.driver == "sim")  # fmt: skip
     with shown as live_view, Interrupts() as irq:
         return execute(session, protocol, trials, spec, irq, yes=yes, jobs=jobs, command="resume",
                        plan_text=text, plan_answer=answer, view=live_view)  # fmt: skip

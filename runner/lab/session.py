@@ -540,6 +540,13 @@ class SessionOutcome:
     interrupted: bool = False  # a signal stopped it
 
 
+def runs_in_pool(spec: RigSpec, jobs: int, n_trials: int, *, unattended: bool) -> bool:
+    """Whether a session's trials run in a pool of worker processes: only where nothing is real (simulated
+    devices, simulated clock, prompts answered yes), with more than one job and trial."""
+    return (jobs > 1 and n_trials > 1 and unattended and spec.driver == "sim" and spec.sensor == "sim"
+            and not spec.wall_clock)  # fmt: skip
+
+
 class SessionRunner:
     """Runs trials of a session on a rig: prompts, journal, pauses after trips, interruption."""
 
@@ -654,11 +661,8 @@ class SessionRunner:
         self.session.journal.append("", SESSION_STOPPED, why, interrupted=True)
 
     def _executor(self, trials: list[Trial]) -> Any:
-        # Parallel only where nothing is real: simulated devices, simulated clock, prompts answered yes.
-        spec = self.session.spec
-        parallel = (self.jobs > 1 and len(trials) > 1 and isinstance(self.operator, AutoOperator)
-                    and spec.driver == "sim" and spec.sensor == "sim" and not spec.wall_clock
-                    and self.on_log is None)  # fmt: skip
+        parallel = self.on_log is None and runs_in_pool(self.session.spec, self.jobs, len(trials),
+                                                        unattended=isinstance(self.operator, AutoOperator))  # fmt: skip
         if not parallel:
             self.jobs = 1
             return _Inline(self._run_inline)
