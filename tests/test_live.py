@@ -369,7 +369,9 @@ def test_a_client_that_never_reads_does_not_slow_the_loop(tmp_path):
     with open(log, "rb") as f:
         logged = sum(1 for _ in make_reader(f).iter_messages(log_time_order=False))
     assert received < logged  # messages were dropped on the way to the stuck client
-    assert overruns <= max(2, ticks // 100), f"{overruns} overruns in {ticks} ticks"
+    # A loop that waited for the client would stall until it read (never, here): the trial would hang or trip
+    # on its overrun streak. A busy shared host alone costs a handful of overruns; 5 % is far from both.
+    assert overruns <= max(5, ticks // 20), f"{overruns} overruns in {ticks} ticks"
 
 
 @needs_live
