@@ -305,6 +305,41 @@ def test_live_run_streams_the_trial_to_a_websocket_client(tmp_path):
 
 
 @needs_live
+def test_trial_start_a_safety_trip_and_the_end_reach_events_as_they_happen(tmp_path):
+    """A trial that trips (max_torque_nm below the contact torque): the client sees, on /events, the trial
+    start, its phases, the trip (kind "safety", with the reason) and the trial's end, while the run goes on."""
+    from runner.live.client import connect, handshake, parse_message_data, subscribe
+
+    proc = _valve("run", str(PROTOCOL), "--sim", "--realtime", "--yes", "--out", str(tmp_path / "s"), "--live",
+                  "--live-port", "0", "--set", "safety.max_torque_nm=0.05", *SHORT)  # fmt: skip
+    events: list[dict] = []
+
+    async def read() -> None:
+        async with await connect(url) as ws:
+            _, channels = await handshake(ws, {record.EVENTS})
+            await subscribe(ws, channels, [record.EVENTS])
+            while not any(e["text"].endswith("aborted") or " aborted: " in e["text"] for e in events):
+                frame = await asyncio.wait_for(ws.recv(), 60.0)
+                if isinstance(frame, bytes):
+                    events.append(orjson.loads(parse_message_data(frame)[2]))
+
+    try:
+        url, _ = _live_url(proc)
+        asyncio.run(read())
+        output = proc.communicate(timeout=120)[0]
+    finally:
+        proc.kill()
+    assert proc.returncode == 1, output  # a trial that did not finish
+    texts = [(e["kind"], e["text"]) for e in events]
+    assert (record.EVENT_MESSAGE, "trial A_tx+0_ty-15_r0 started (1 of 1)") in texts
+    assert (record.EVENT_PHASE, "approach") in texts
+    trips = [t for k, t in texts if k == record.EVENT_SAFETY]
+    assert any("exceeds max_torque_nm" in t for t in trips), texts
+    assert texts[-1][0] == record.EVENT_SAFETY and texts[-1][1].startswith("trial A_tx+0_ty-15_r0 aborted: torque")
+    assert texts.index((record.EVENT_PHASE, "approach")) < texts.index(next(x for x in texts if x[0] == "safety"))
+
+
+@needs_live
 def test_trial_metadata_is_latched_for_a_client_that_comes_later():
     from runner.live.server import FoxgloveSink
 
@@ -390,7 +425,8 @@ def test_replay_live_streams_a_shipped_sample_log():
     assert proc.returncode == 0, output
     # the sample is 10 Hz: nothing to decimate; every state arrives, in order, as logged
     assert [(t, d) for topic, t, d in got if topic == record.CONTROLLER_STATE] == logged
-    assert [orjson.loads(d) for topic, _, d in got if topic == TRIAL_TOPIC] == [meta]
+    trial = [orjson.loads(d) for topic, _, d in got if topic == TRIAL_TOPIC]
+    assert trial and all(m == meta for m in trial)  # latched: sent again when /trial's subscription came in
     assert "done:" in output
 
 
