@@ -27,6 +27,7 @@ from runner.cli import (  # noqa: E402
     admittance,
     analysis,
     bench,
+    live,
     netft,
     replay,
     robot,
@@ -54,6 +55,7 @@ robot.register(app)
 netft.register(app)
 sim.register(app)
 admittance.register(app)
+live.register(app)
 
 
 def main() -> None:
