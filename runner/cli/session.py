@@ -85,6 +85,9 @@ def resume(
             session = open_session(directory)  # locked from here: reconcile and move-aside are ours alone
         except SessionError as exc:
             fail(str(exc))
+        if session.lock is not None and session.lock.taken_from:
+            console.print(f"[yellow]note:[/] the session lock was held for pid {session.lock.taken_from}, which is not "
+                          "running (processes it left behind held it): taken over", soft_wrap=True)  # fmt: skip
         try:
             code = _resume_locked(session, protocol, spec, yes=yes, jobs=jobs or _default_jobs())
         finally:

@@ -11,14 +11,21 @@
 
 The handler only sets attributes and raises: no locks, no I/O, nothing that could deadlock inside it.
 Worker processes of the dry run's pool ignore both signals (`ignore_in_worker`); a terminal's Ctrl-C
-reaches the whole process group, and only the parent decides what a signal means.
+reaches the whole process group, and only the parent decides what a signal means. Since they ignore
+SIGTERM, they must not outlive the parent: `die_with_parent` arms Linux's parent-death signal (SIGKILL)
+and, everywhere, a thread that ends the worker once its parent pid changes (the parent died, the worker
+was re-parented).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import os
 import signal
+import sys
 import threading
+import time
 from collections.abc import Iterator
 from types import FrameType, TracebackType
 from typing import Any
@@ -130,3 +137,33 @@ def ignore_in_worker() -> None:
     """Pool-worker initializer: the parent handles the signals; a worker must not die mid-write on them."""
     for s in _SIGNALS:
         signal.signal(s, signal.SIG_IGN)
+
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def die_with_parent(parent_pid: int, *, poll_s: float = 0.25) -> None:
+    """Pool-worker initializer: end this process (SIGKILL) when `parent_pid` ends, even by SIGKILL.
+
+    Linux delivers the parent-death signal when the thread that forked this process exits: the pool
+    forks its workers from the thread that runs the session. The parent-pid watch covers the other
+    systems, and a parent that died before the signal was armed."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):  # no libc or no prctl: the watch still runs
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    if os.getppid() != parent_pid:  # already orphaned: the signal was armed too late to fire
+        os.kill(os.getpid(), signal.SIGKILL)
+    watch_parent(parent_pid, poll_s=poll_s)
+
+
+def watch_parent(parent_pid: int, *, poll_s: float = 0.25) -> threading.Thread:
+    """A daemon thread that SIGKILLs this process once its parent is no longer `parent_pid` (portable)."""
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os.kill(os.getpid(), signal.SIGKILL)  # as the parent-death signal: no cleanup, the .part log stays
+
+    thread = threading.Thread(target=watch, name="valve-parent-watch", daemon=True)
+    thread.start()
+    return thread

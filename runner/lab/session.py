@@ -6,8 +6,9 @@ Layout of DIR (docs/runner.md has the formats):
   protocol.json    the resolved protocol (every default filled in), exactly what the hash covers
   journal.jsonl    append-only, fsynced: trial states (planned/started/finished/aborted/failed, with a
                    reason), operator prompts and answers, files moved aside, the session starting/stopping
-  session.lock     flock'ed by the process running the session (`valve status` shows it; a killed
-                   process releases it)
+  session.lock     flock'ed by the process running the session, which writes its pid in it (`valve
+                   status` shows it; a killed process releases it). A lock still held for a pid that is
+                   not running (its leftover processes hold it) is taken over: the file is replaced
   <trial_id>.mcap  one log per trial, written as .mcap.part and renamed when the trial ends; a stale log
                    of an earlier attempt is renamed <trial_id>.attemptN.mcap[.part] before a re-run, never
                    deleted
@@ -27,8 +28,9 @@ import multiprocessing as mp
 import os
 import socket
 import subprocess
+import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,7 +44,7 @@ from protocols import record
 from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
 from runner import __version__
 from runner.lab.devices import Rig, RigNotReady, RigSpec, SimRig, TrialDevices, build_sim
-from runner.lab.interrupt import NoInterrupts, ignore_in_worker
+from runner.lab.interrupt import NoInterrupts, die_with_parent, ignore_in_worker
 from runner.lab.journal import (
     FAILED,
     FINISHED,
@@ -132,39 +134,125 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+_LOCK_WAIT_S = 5.0  # how long to wait for another valve process that is taking the lock right now
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether `pid` is a running process. A zombie is not: it ended, and only its parent may reap it."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # another user's process: it exists
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True  # no /proc: kill(pid, 0) said it exists
+    return stat[stat.rindex(")") + 2 :][:1] not in ("Z", "X")
+
+
+def _lock_pid(fd: int) -> int | None:
+    text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
+    return int(text) if text.isdigit() else None
+
+
+@contextlib.contextmanager
+def _taking_locks(directory: Path) -> Iterator[None]:
+    """One valve process at a time decides who holds DIR/session.lock (a flock on DIR itself, held for
+    that decision only): two resumes cannot both take over a lock left to a dead run's leftovers."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        deadline = time.monotonic() + _LOCK_WAIT_S
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise SessionError(f"{directory}: another valve process is taking its lock; try again") from None
+                time.sleep(0.01)
+        yield
+    finally:
+        os.close(fd)
+
+
 class SessionLock:
-    """An exclusive flock on DIR/session.lock while a process runs the session (released when it dies)."""
+    """An exclusive flock on DIR/session.lock while a process runs the session (released when it dies).
+
+    The lock belongs to a live process: one held for a pid that is not running any more (its leftover
+    processes, e.g. pool workers of an older release that outlived a SIGKILL, still hold the flock) is
+    taken over by replacing the file; `taken_from` is then that pid."""
 
     def __init__(self, directory: Path) -> None:
         self.path = Path(directory) / LOCK_FILE
         self._fd: int | None = None
+        self.taken_from: int | None = None
+
+    @property
+    def fileno(self) -> int | None:
+        return self._fd
 
     def acquire(self) -> SessionLock:
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            pid = holder(self.path.parent)
-            raise SessionError(
-                f"{self.path.parent} is in use by another valve process"
-                + (f" (pid {pid})" if pid else "")
-                + ": wait for it to end, or stop it first"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+            with _taking_locks(self.path.parent):
+                fd = self._lock(os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644))
+                try:
+                    os.ftruncate(fd, 0)
+                    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+                except BaseException:
+                    os.close(fd)
+                    raise
+        except OSError as exc:
+            raise SessionError(f"{self.path}: cannot take the session's lock: {exc.strerror or exc}") from None
         self._fd = fd
         return self
 
+    def _lock(self, fd: int) -> int:
+        """`fd` locked, or a new lock file's locked fd in its place; `fd` is closed unless returned."""
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return fd
+        except BlockingIOError:
+            try:
+                pid = _lock_pid(fd)
+            finally:
+                os.close(fd)
+        except BaseException:
+            os.close(fd)
+            raise
+        if pid is None or pid_alive(pid):
+            raise SessionError(
+                f"{self.path.parent} is in use by another valve process"
+                + (f" (pid {pid})" if pid else " (pid unknown)")
+                + ": wait for it to end, or stop it first"
+            )
+        # Held, but for a pid that is gone: only its leftovers hold the old file. A new file takes its place.
+        tmp = self.path.with_name(f"{LOCK_FILE}.{os.getpid()}")
+        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a file nobody else has opened
+            os.replace(tmp, self.path)
+            _fsync_dir(self.path.parent)
+        except BaseException:
+            os.close(fd)
+            tmp.unlink(missing_ok=True)
+            raise
+        self.taken_from = pid
+        return fd
+
     def release(self) -> None:
-        # Close, not LOCK_UN: pool workers forked from this process share the lock until they are gone.
+        # Close, not LOCK_UN: the close drops this process's reference (pool workers closed theirs).
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
 
 
 def holder(directory: Path) -> int | None:
-    """The pid running the session in `directory`, or None when nobody holds its lock."""
+    """The live pid running the session in `directory` (-1: held, pid unreadable), or None when nobody
+    holds its lock or only the leftovers of a process that is gone do."""
     path = Path(directory) / LOCK_FILE
     if not path.exists():
         return None
@@ -172,8 +260,10 @@ def holder(directory: Path) -> int | None:
     try:
         fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
     except BlockingIOError:
-        text = path.read_text(encoding="utf-8").strip()
-        return int(text) if text.isdigit() else -1
+        pid = _lock_pid(fd)
+        if pid is None:
+            return -1
+        return pid if pid_alive(pid) else None
     else:
         fcntl.flock(fd, fcntl.LOCK_UN)
         return None
@@ -436,9 +526,13 @@ def run_sim_trial(
 _WORKER_STOP: Any = None  # the pool's shared stop event, in a worker process
 
 
-def _worker_init(stop_event: Any) -> None:
+def _worker_init(stop_event: Any, parent_pid: int, close_fds: tuple[int, ...]) -> None:
     global _WORKER_STOP
+    die_with_parent(parent_pid)
     ignore_in_worker()
+    for fd in close_fds:  # the session lock, inherited by fork: it must be the parent's alone
+        with contextlib.suppress(OSError):
+            os.close(fd)
     _WORKER_STOP = stop_event
 
 
@@ -483,13 +577,15 @@ class _Inline:
 
 
 class _Pool:
-    """`jobs` worker processes for the unattended dry run; they ignore signals and poll `stop_event`."""
+    """`jobs` worker processes for the unattended dry run; they ignore signals, poll `stop_event`, die with
+    this process and close `close_fds` (this process's, inherited when they are forked)."""
 
-    def __init__(self, jobs: int) -> None:
+    def __init__(self, jobs: int, close_fds: Iterable[int] = ()) -> None:
         ctx = mp.get_context()
         self.stop_event = ctx.Event()
+        inherited = tuple(close_fds) if ctx.get_start_method() == "fork" else ()
         self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
-                                        initargs=(self.stop_event,))  # fmt: skip
+                                        initargs=(self.stop_event, os.getpid(), inherited))  # fmt: skip
 
     def submit(self, job: TrialJob) -> Future:
         return self.pool.submit(_pool_trial, job)
@@ -655,7 +751,8 @@ class SessionRunner:
         if not parallel:
             self.jobs = 1
             return _Inline(self._run_inline)
-        return _Pool(self.jobs)
+        lock = self.session.lock.fileno if self.session.lock is not None else None
+        return _Pool(self.jobs, close_fds=() if lock is None else (lock,))
 
     # -- prompts ------------------------------------------------------------------------------
     def _ask_valve(self, t: Trial) -> tuple[str, Answer]:

@@ -1,0 +1,237 @@
+"""Faults a hostile test campaign found getting through (issue 16), each reproduced with real processes,
+real signals and real files: orphaned pool workers and the lock they held, silent skips in `valve analyze`,
+unchecked chunk CRCs and cut footers, damaged session files, an unsafe protocol name, and the smaller ones
+(a duration with no cap, --jobs beyond the trials and cores, a sensor rate that must trip, a deleted log of
+a finished trial, the session_stopped wording, recover into a full disk, a second SIGTERM in the report).
+
+Waits are bounded (WAIT_S), nothing timed is asserted; every process a test starts is ended by its pid.
+docs/runner.md's "what survives what" table lists each fault with its outcome.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+from typing import Any
+
+import pytest
+from typer.testing import CliRunner
+
+from runner.cli import app
+from runner.lab.journal import Journal
+from tests.test_interrupt import wait_for
+from tests.test_session import finished_logs
+
+ROOT = Path(__file__).resolve().parents[1]
+HARDWARE = ROOT / "protocols" / "paper-hardware.toml"
+VALVE = Path(sys.executable).parent / "valve"
+WAIT_S = 60.0  # an upper bound for a process to reach a state; never a measured duration
+FAST = ["--set", "controller.duration_s=1", "--set", "controller.stop.hold_s=0"]
+LINUX_PROC = Path("/proc/self/stat").exists()
+
+
+# Helpers --------------------------------------------------------------------------------------------
+
+
+def valve(*args: object, input: str | None = None):
+    return CliRunner().invoke(app, [str(a) for a in args], input=input)
+
+
+def no_traceback(res) -> None:
+    """The command ended by its own exit code, not by an exception it let through."""
+    assert res.exception is None or isinstance(res.exception, SystemExit), repr(res.exception)
+
+
+def entries(out: Path) -> list[dict]:
+    return Journal(out / "journal.jsonl").entries()
+
+
+def started(out: Path, n: int = 1) -> list[str]:
+    if not (out / "journal.jsonl").exists():
+        return []
+    ids = [e["trial_id"] for e in entries(out) if e.get("state") == "started"]
+    return ids if len(ids) >= n else []
+
+
+def snapshot(directory: Path) -> dict[str, tuple[bytes, int]]:
+    """Every file's bytes and mode: "no change to the files" is this, equal before and after."""
+    return {p.name: (p.read_bytes(), p.stat().st_mode) for p in sorted(directory.iterdir()) if p.is_file()}
+
+
+def proc_stat(pid: int) -> list[str] | None:
+    """/proc/PID/stat's fields after the command name (state first), or None when there is no such process."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    return text[text.rindex(")") + 2 :].split()
+
+
+def alive(pid: int) -> bool:
+    fields = proc_stat(pid)
+    return fields is not None and fields[0] not in ("Z", "X")  # a zombie has ended; only its parent can reap it
+
+
+def children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            fields = proc_stat(int(entry.name))
+            if fields is not None and int(fields[1]) == pid and fields[0] not in ("Z", "X"):
+                found.append(int(entry.name))
+    return found
+
+
+_STARTED: list[subprocess.Popen] = []
+_PIDS: list[int] = []  # processes not ours to wait for (orphaned workers): killed by pid when a test fails
+
+
+@pytest.fixture(autouse=True)
+def _no_process_left_behind():
+    yield
+    while _PIDS:  # first: orphans hold their parent's pipes open
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(_PIDS.pop(), signal.SIGKILL)
+    while _STARTED:
+        proc = _STARTED.pop()
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=WAIT_S)
+
+
+def popen(cmd: list[object], **kw: Any) -> subprocess.Popen:
+    kw.setdefault("stdout", subprocess.PIPE)
+    kw.setdefault("stderr", subprocess.PIPE)
+    proc = subprocess.Popen([str(c) for c in cmd], text=True, cwd=kw.pop("cwd", ROOT), **kw)
+    _STARTED.append(proc)
+    return proc
+
+
+@pytest.fixture(scope="module")
+def two_done(tmp_path_factory) -> Path:
+    """A finished two-trial session, copied by the tests that damage it."""
+    out = tmp_path_factory.mktemp("base") / "s"
+    res = valve("run", HARDWARE, "--sim", "--yes", "--out", out, "--limit", "2", *FAST)
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.fixture
+def session_copy(two_done: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "s"
+    shutil.copytree(two_done, out)
+    return out
+
+
+@pytest.fixture
+def one_left(tmp_path: Path) -> Path:
+    """A two-trial session with a trial left: the operator declined the first grasp."""
+    out = tmp_path / "s"
+    res = valve("run", HARDWARE, "--sim", "--out", out, "--limit", "2", *FAST, input="y\ny\nn\n")
+    assert res.exit_code == 1, res.output
+    return out
+
+
+# 1. Pool workers die with their parent; the lock belongs to a live process only ------------------------
+
+
+@pytest.mark.skipif(not LINUX_PROC, reason="finds the workers through /proc")
+def test_workers_die_with_a_sigkilled_parent_and_resume_is_not_blocked(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    proc = popen([VALVE, "run", HARDWARE, "--sim", "--yes", "--jobs", "2", "--limit", "6", "--out", out],
+                 start_new_session=True)  # fmt: skip
+    wait_for(lambda: started(out, 2), "two trials running in the pool", proc)
+    workers = wait_for(lambda: children(proc.pid) if len(children(proc.pid)) == 2 else [], "two workers", proc)
+    _PIDS.extend(workers)
+    os.kill(proc.pid, signal.SIGKILL)  # the parent only, as `kill -9 PID` does
+    proc.wait(WAIT_S)
+    wait_for(lambda: not any(alive(w) for w in workers), "the workers to die with their parent")
+
+    status = json.loads(valve("status", out, "--json").output)
+    assert status["running_pid"] is None  # nobody holds the lock
+    res = valve("resume", out, "--yes")
+    assert res.exit_code == 0, res.output
+    trials = json.loads((out / "session.json").read_text())["trials"]
+    assert finished_logs(out) == dict.fromkeys(trials, 1)
+
+
+PARENT_WATCH = textwrap.dedent(
+    """
+    import multiprocessing as mp, os, sys, time
+    from runner.lab.interrupt import watch_parent
+
+    def worker(parent):
+        watch_parent(parent, poll_s=0.05)  # the portable check alone: no parent-death signal armed
+        time.sleep(600)
+
+    if __name__ == "__main__":
+        p = mp.get_context("fork").Process(target=worker, args=(os.getpid(),))
+        p.start()
+        print(p.pid, flush=True)
+        time.sleep(600)
+    """
+)
+
+
+@pytest.mark.skipif(not LINUX_PROC, reason="follows the worker through /proc")
+def test_the_parent_watch_ends_an_orphan_where_no_parent_death_signal_exists(tmp_path: Path) -> None:
+    script = tmp_path / "watch.py"
+    script.write_text(PARENT_WATCH)
+    proc = popen([sys.executable, script])
+    worker = int(proc.stdout.readline())
+    _PIDS.append(worker)
+    assert alive(worker)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=WAIT_S)
+    wait_for(lambda: not alive(worker), "the orphan to notice its parent is gone")
+
+
+ORPHAN = textwrap.dedent(
+    """
+    import fcntl, os, sys, time
+    fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT, 0o644)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # as an orphaned worker of the dead run holds its inherited lock
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{sys.argv[2]}\\n".encode())
+    print("locked", flush=True)
+    time.sleep(600)
+    """
+)
+
+
+def test_a_lock_held_for_a_dead_pid_does_not_block_resume_but_a_live_one_does(tmp_path: Path, one_left: Path) -> None:
+    out = one_left
+    script = tmp_path / "orphan.py"
+    script.write_text(ORPHAN)
+
+    live = popen([sys.executable, script, out / "session.lock", os.getpid()])  # a live valve process "holds" it
+    assert live.stdout.readline().strip() == "locked"
+    res = valve("resume", out, "--yes")
+    assert res.exit_code == 2 and f"in use by another valve process (pid {os.getpid()})" in res.output
+    live.kill()
+    live.communicate(timeout=WAIT_S)
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(gone.stdout)
+    orphan = popen([sys.executable, script, out / "session.lock", dead_pid])
+    assert orphan.stdout.readline().strip() == "locked"
+    status = json.loads(valve("status", out, "--json").output)
+    assert status["running_pid"] is None  # the pid in the lock is dead: nobody runs the session
+    res = valve("resume", out, "--yes")
+    assert res.exit_code == 0, res.output
+    assert f"pid {dead_pid}" in res.output and "not running" in res.output  # said, not silent
+    trials = json.loads((out / "session.json").read_text())["trials"]
+    assert finished_logs(out) == dict.fromkeys(trials, 1)
+    assert orphan.poll() is None  # its lock is on a file that is no longer the session's
+    assert json.loads(valve("status", out, "--json").output)["running_pid"] is None
+
+
+# 2. `valve analyze` exit codes -------------------------------------------------------------------------
