@@ -607,7 +607,7 @@ def test_cli_analyze_reports_bad_input_by_file_and_still_analyses_the_rest(cli, 
     missing = tmp_path / "missing.mcap"
     out = tmp_path / "out"
     res = cli("analyze", good, tmp_path / "notmcap.mcap", anon, missing, "--out", out, "--no-figures")
-    assert res.exit_code == 0  # non-zero only when nothing could be analysed (the next test)
+    assert res.exit_code == 1  # inputs were skipped; 2 only when nothing could be analysed (the next test)
     assert "Traceback" not in res.output
     assert f"{tmp_path / 'notmcap.mcap'}: not an MCAP file" in res.output
     assert f'{anon}: no "trial" metadata record' in res.output
@@ -633,7 +633,7 @@ def test_an_unsupported_log_schema_version_is_refused_by_name(tmp_path):
 
 def test_cli_analyze_with_nothing_to_analyse_fails_clearly(cli, tmp_path):
     res = cli("analyze", tmp_path / "nope", "--out", tmp_path / "out")
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "no such file or directory" in res.output and "no trial log could be analysed" in res.output
     res = cli("analyze", tmp_path, "--out", tmp_path / "out2", "--window", "middle")
     assert res.exit_code == 2 and "settled" in res.output  # a usage error

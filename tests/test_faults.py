@@ -21,6 +21,7 @@ import textwrap
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
@@ -235,3 +236,26 @@ def test_a_lock_held_for_a_dead_pid_does_not_block_resume_but_a_live_one_does(tm
 
 
 # 2. `valve analyze` exit codes -------------------------------------------------------------------------
+
+
+def test_analyze_exits_1_when_an_input_was_skipped_and_2_when_nothing_was_analysed(
+    session_copy: Path, tmp_path: Path
+) -> None:
+    missing = tmp_path / "no-such-dir"
+    res = valve("analyze", session_copy, missing, "--out", tmp_path / "r1", "--no-figures")
+    assert res.exit_code == 1, res.output
+    assert f"{missing}: no such file or directory" in res.output
+    assert len(pd.read_csv(tmp_path / "r1" / "trials.csv")) == 2  # what could be analysed was written
+
+    res = valve("analyze", missing, "--out", tmp_path / "r2")
+    assert res.exit_code == 2 and "no trial log could be analysed" in res.output
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not a log")
+    res = valve("analyze", junk, "--out", tmp_path / "r3")
+    assert res.exit_code == 2 and "not an MCAP file" in res.output
+
+    res = valve("analyze", session_copy, "--out", tmp_path / "r4", "--no-figures")
+    assert res.exit_code == 0, res.output
+
+
+# 3. Chunk CRCs, a cut footer or summary ----------------------------------------------------------------

@@ -3,7 +3,7 @@
 runner/cli/__init__.py wires these in with `analysis.register(app)`. The library (analysis/) returns
 values; this module renders them with rich. Bad input (a missing path, a file that is not MCAP, a
 log without "trial" metadata) is reported by file name with a non-zero exit, never a traceback;
-the other files are still analysed.
+the other files are still analysed and the report written.
 """
 
 from __future__ import annotations
@@ -19,8 +19,11 @@ from rich.table import Table
 
 from runner.cli import ui
 
-# Exit codes: 0 every input analysed; 1 some input skipped (bad file, missing path) or no trial at all.
+# `valve analyze`: 0 every input analysed; 1 some input skipped (a bad file, a missing path), the rest
+# analysed and written; 2 nothing could be analysed (or --out cannot take the report).
+# `valve inspect`: 1 for a file it cannot read as a trial log.
 EXIT_BAD_INPUT = 1
+EXIT_SKIPPED, EXIT_NOTHING = 1, 2
 
 
 def _consoles() -> tuple[Console, Console]:
@@ -82,7 +85,7 @@ def analyze(
         raise typer.BadParameter(f"must be a number >= 0 s, got {min_hold}", param_hint="--min-hold")
     if out.exists() and not out.is_dir():
         err.print(f"[red]error:[/] {escape(str(out))}: --out exists and is not a directory")
-        raise typer.Exit(EXIT_BAD_INPUT)
+        raise typer.Exit(EXIT_NOTHING)
 
     progress = Progress(
         TextColumn("[progress.description]{task.description}"),
@@ -113,7 +116,7 @@ def analyze(
             report = write_report(out, analysis, include_truncated=include_truncated, figures=figures)
         except OSError as e:
             err.print(f"[red]error:[/] cannot write the report: {escape(str(e))}")
-            raise typer.Exit(EXIT_BAD_INPUT) from None
+            raise typer.Exit(EXIT_NOTHING) from None
 
     for s in analysis.skipped:
         err.print(f"[red]error:[/] {escape(str(s.path))}: {escape(s.reason)} (skipped)")
@@ -134,9 +137,11 @@ def analyze(
         f"wrote {escape(str(report.trials_csv))}, cases.csv, summary.md, summary.json"
         + (f" and {len(report.figures)} figure(s)" if report.figures else "")
     )
-    if not analysis.results:  # skipped files are reported above; only "nothing analysed" fails the command
+    if not analysis.results:
         err.print("[red]error:[/] no trial log could be analysed")
-        raise typer.Exit(EXIT_BAD_INPUT)
+        raise typer.Exit(EXIT_NOTHING)
+    if analysis.skipped:  # named above; the report holds the rest
+        raise typer.Exit(EXIT_SKIPPED)
 
 
 def inspect(
