@@ -4,12 +4,16 @@ One pass over each file's bytes: schemas, channels, metadata and messages are co
 order; only the messages of the requested topics are kept and JSON-decoded (orjson, one call per
 topic), and each topic's columns are built from lists. A log whose writer never finished (no
 DataEnd record, or a file named ``*.mcap.part``) is read up to its last complete chunk and
-flagged ``truncated``.
+flagged ``truncated``; so is a log with a damaged chunk (its CRC does not match what it holds), read up
+to the chunk before it. A log whose data section is whole but whose summary or footer is cut short or
+damaged says so in ``summary_problem`` (readers that seek, Foxglove's among them, need the summary;
+`valve recover` writes a whole copy).
 """
 
 from __future__ import annotations
 
 import struct
+import zlib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from io import BytesIO
@@ -31,6 +35,7 @@ __all__ = [
     "find_logs",
     "load_log",
     "load_logs",
+    "tail_problem",
 ]
 
 # The topics the analysis needs: the law's state (tilts, torques, n, θ, V) and the phase events.
@@ -40,6 +45,7 @@ _MAGIC = b"\x89MCAP0\r\n"
 _LOG_SUFFIXES = (".mcap", ".mcap.part")
 
 # MCAP opcodes (https://mcap.dev/spec).
+_OP_FOOTER = 0x02
 _OP_SCHEMA = 0x03
 _OP_CHANNEL = 0x04
 _OP_MESSAGE = 0x05
@@ -50,6 +56,7 @@ _OP_DATA_END = 0x0F
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, body length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, summary crc
 
 
 class LogError(Exception):
@@ -90,6 +97,7 @@ class LoadedLog:
     topic_spans_ns: dict[str, tuple[int, int]]  # topic -> (first, last) log time of its messages
     truncated: bool
     truncation_reason: str = ""
+    summary_problem: str = ""  # what is wrong with a whole data section's summary or footer ("" when nothing)
     bytes_read: int = 0
     notes: list[str] = field(default_factory=list)
 
@@ -229,6 +237,9 @@ def load_log(
     if path.name.endswith(".mcap.part"):
         truncated = True
         reason = reason or "file named *.mcap.part: its writer did not finish"
+    tail = tail_problem(buf, scan.data_end) if scan.data_end is not None and not truncated else ""
+    if tail:
+        notes.append(f"summary: {tail} (the data is whole; `valve recover` writes a whole copy)")
 
     counts: dict[str, int] = {}
     schema_names: dict[str, str] = {}
@@ -264,6 +275,7 @@ def load_log(
         topic_spans_ns=spans,
         truncated=truncated,
         truncation_reason=reason,
+        summary_problem=tail,
         bytes_read=len(buf),
         notes=notes,
     )
@@ -296,6 +308,7 @@ class _Scan:
         self.metadata: dict[str, dict[str, str]] = {}
         self.spans: dict[int, list[int]] = {}  # channel id -> [first, last] log time (ns)
         self.truncation_reason = ""
+        self.data_end: int | None = None  # where the data section ends (after DataEnd), once it is read
 
     def run(self, buf: bytes) -> None:
         view = memoryview(buf)
@@ -319,10 +332,19 @@ class _Scan:
                     data = _chunk_records(view, body, nxt)
                     self._records(memoryview(data), 0, len(data))
                 except _BadRecord as e:
-                    self.truncation_reason = f"unreadable chunk at byte {pos}: {e}"
+                    what = "damaged" if isinstance(e, _BadCRC) else "unreadable"
+                    self.truncation_reason = f"{what} chunk at byte {pos}: {e}"
                     return
             elif op == _OP_DATA_END:
-                return  # the data section is complete; the summary section repeats what we have
+                # The data section is complete; the summary section repeats what we have (tail_problem checks it).
+                (crc,) = struct.unpack_from("<I", buf, body) if length >= 4 else (0,)
+                got = zlib.crc32(view[:pos]) if crc else 0
+                if got != crc:
+                    self.truncation_reason = (f"damaged data section: its CRC does not match (recorded "
+                                              f"0x{crc:08x}, computed 0x{got:08x}): a record outside the chunks "
+                                              "changed")  # fmt: skip
+                self.data_end = nxt
+                return
             else:
                 try:
                     self._record(view, op, body, nxt)
@@ -395,10 +417,14 @@ class _BadRecord(Exception):
     pass
 
 
+class _BadCRC(_BadRecord):
+    """A chunk whose records do not have the CRC it recorded: bytes changed since it was written."""
+
+
 def _chunk_records(view: memoryview, body: int, nxt: int) -> bytes | memoryview:
     if body + _CHUNK_HEAD.size > nxt:
         raise _BadRecord("chunk header too short")
-    _start, _end, usize, _crc, clen = _CHUNK_HEAD.unpack_from(view, body)
+    _start, _end, usize, crc, clen = _CHUNK_HEAD.unpack_from(view, body)
     p = body + _CHUNK_HEAD.size
     compression = bytes(view[p : p + clen]).decode()
     p += clen
@@ -428,7 +454,32 @@ def _chunk_records(view: memoryview, body: int, nxt: int) -> bytes | memoryview:
         raise _BadRecord(f"cannot decompress ({compression}): {e}") from None
     if len(out) != usize:
         raise _BadRecord(f"chunk decompressed to {len(out)} bytes, expected {usize}")
+    if crc:  # 0: the writer did not compute one
+        got = zlib.crc32(out)
+        if got != crc:
+            raise _BadCRC(f"its CRC does not match (recorded 0x{crc:08x}, computed 0x{got:08x})")
     return out
+
+
+def tail_problem(buf: bytes | memoryview, data_end: int | None = None) -> str:
+    """What is wrong with the end of a whole MCAP file: "" when it ends with its footer and closing magic,
+    the footer points at the summary (right after the data section, `data_end`, when given) and the
+    summary's CRC matches (https://mcap.dev/spec#footer-op0x02)."""
+    n = len(buf)
+    foot = n - len(_MAGIC) - _FOOTER.size
+    if foot < len(_MAGIC) or bytes(buf[n - len(_MAGIC) :]) != _MAGIC:
+        return "the file does not end with the MCAP magic: cut short inside its summary or footer"
+    op, length, summary_start, _offsets, crc = _FOOTER.unpack_from(buf, foot)
+    if op != _OP_FOOTER or length != _FOOTER.size - 9:
+        return "no footer record before the closing magic: the summary or footer is damaged"
+    start = summary_start or foot  # 0: no summary section
+    if not len(_MAGIC) <= start <= foot or (data_end is not None and start != data_end):
+        return f"the footer puts the summary at byte {summary_start}, not after the data section: it is damaged"
+    if crc:  # from the summary's start through the footer's summary offset start
+        got = zlib.crc32(buf[start : foot + _FOOTER.size - 4])
+        if got != crc:
+            return f"the summary's CRC does not match (recorded 0x{crc:08x}, computed 0x{got:08x}): it is damaged"
+    return ""
 
 
 def _schema_fields(topic: str, schema: Schema | None) -> list[str]:

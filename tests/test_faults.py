@@ -15,16 +15,21 @@ import json
 import os
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import lz4.frame
 import pandas as pd
 import pytest
+from mcap.reader import make_reader
 from typer.testing import CliRunner
 
+from analysis import load_log
 from runner.cli import app
 from runner.lab.journal import Journal
 from tests.test_interrupt import wait_for
@@ -259,3 +264,150 @@ def test_analyze_exits_1_when_an_input_was_skipped_and_2_when_nothing_was_analys
 
 
 # 3. Chunk CRCs, a cut footer or summary ----------------------------------------------------------------
+
+
+def _chunks(data: bytes) -> list[tuple[int, int, int]]:
+    """(record start, compressed data start, compressed data end) of every chunk, in file order."""
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            body = pos + 9
+            clen = struct.unpack_from("<I", data, body + 28)[0]
+            start = body + 32 + clen + 8
+            out.append((pos, start, start + struct.unpack_from("<Q", data, body + 32 + clen)[0]))
+        if op == 0x0F:  # DataEnd
+            break
+        pos += 9 + length
+    return out
+
+
+def _flip_a_value(data: bytes, chunk: tuple[int, int, int]) -> bytes:
+    """A digit inside the chunk's lz4 literals changed so that the chunk still decompresses, to other values."""
+    _, a, b = chunk
+    original = lz4.frame.decompress(data[a:b])
+    for p in range(a + 16, b):
+        if 0x31 <= data[p] <= 0x38:
+            bad = bytearray(data)
+            bad[p] += 1
+            try:
+                changed = lz4.frame.decompress(bytes(bad[a:b]))
+            except RuntimeError:
+                continue
+            if len(changed) == len(original) and changed != original:
+                return bytes(bad)
+    raise AssertionError("no literal digit found in the chunk")
+
+
+def test_a_flipped_bit_in_a_chunk_is_reported_and_read_like_a_truncation(session_copy: Path, tmp_path: Path) -> None:
+    path = sorted(session_copy.glob("*.mcap"))[0]
+    data = path.read_bytes()
+    chunks = _chunks(data)
+    assert len(chunks) >= 3, "the log has chunks before and after the damaged one"
+    damaged = chunks[len(chunks) // 2]
+    bad = tmp_path / path.name
+    bad.write_bytes(_flip_a_value(data, damaged))
+
+    whole = load_log(path, topics=None)
+    log = load_log(bad, topics=None)
+    assert not whole.truncated and log.truncated
+    assert "CRC" in log.truncation_reason and f"byte {damaged[0]}" in log.truncation_reason
+    assert 0 < log.n_messages < whole.n_messages  # the chunks before the damaged one, nothing of it or after
+    read = {topic: df for topic, df in log.topics.items() if len(df)}
+    assert read
+    for topic, kept in read.items():  # every value read is the value written
+        pd.testing.assert_frame_equal(kept, whole.topics[topic].iloc[: len(kept)])
+
+    res = valve("inspect", bad)
+    assert "CRC" in res.output and "truncated" in res.output and ", complete" not in res.output
+    res = valve("analyze", bad, "--out", tmp_path / "r", "--no-figures")
+    row = pd.read_csv(tmp_path / "r" / "trials.csv").iloc[0]
+    assert bool(row["truncated"]) and "CRC" in row["notes"]
+
+    res = valve("recover", bad, "--out", tmp_path / "rec.mcap")
+    assert res.exit_code == 0, res.output
+    rec = load_log(tmp_path / "rec.mcap", topics=None)
+    assert not rec.truncated and rec.outcome["status"] == "failed" and "CRC" in rec.outcome["reason"]
+    assert rec.message_counts == log.message_counts  # what the loader kept, no more
+
+
+@pytest.mark.parametrize("cut", [3, 20, 60, 400])  # in the closing magic, the footer, the summary offsets, deeper
+def test_a_log_cut_in_its_footer_or_summary_is_not_complete_and_recover_repairs_it(
+    session_copy: Path, tmp_path: Path, cut: int
+) -> None:
+    path = sorted(session_copy.glob("*.mcap"))[0]
+    short = tmp_path / path.name
+    short.write_bytes(path.read_bytes()[:-cut])
+    log = load_log(short)
+    assert log.summary_problem and not log.truncated  # its data section is whole
+    res = valve("inspect", short)
+    assert res.exit_code == 0 and ", complete" not in res.output and "valve recover" in res.output, res.output
+
+    res = valve("recover", short, "--out", tmp_path / "fixed.mcap")
+    assert res.exit_code == 0, res.output
+    fixed = load_log(tmp_path / "fixed.mcap")
+    whole = load_log(path)
+    assert not fixed.summary_problem and not fixed.truncated
+    assert fixed.message_counts == whole.message_counts and fixed.outcome == whole.outcome
+    with open(tmp_path / "fixed.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count == whole.n_messages  # seekable again
+
+
+def test_a_summary_with_a_changed_byte_fails_its_crc(session_copy: Path, tmp_path: Path) -> None:
+    path = sorted(session_copy.glob("*.mcap"))[0]
+    data = bytearray(path.read_bytes())
+    data[-8 - 29 - 30] ^= 0x01  # inside the summary offsets, before the footer
+    bad = tmp_path / path.name
+    bad.write_bytes(bytes(data))
+    assert "CRC" in load_log(bad).summary_problem
+    assert "CRC" in valve("inspect", bad).output
+    res = valve("recover", bad, "--out", tmp_path / "fixed.mcap")
+    assert res.exit_code == 0, res.output
+    assert not load_log(tmp_path / "fixed.mcap").summary_problem
+    res = valve("recover", path, "--out", tmp_path / "again.mcap")  # a whole log is still left alone
+    assert res.exit_code == 0 and "nothing to recover" in res.output and not (tmp_path / "again.mcap").exists()
+
+
+# 4. Damaged session files ------------------------------------------------------------------------------
+
+
+def _full_disk_cmd(
+    directory: Path, size: int, cmd: list[object], how: str
+) -> tuple[list[str], Callable[[], None] | None]:
+    """`cmd` with `directory` full after `size` bytes: a tmpfs of that size mounted there (a mount namespace
+    of its own), or a file-size limit (the same failed write, EFBIG instead of ENOSPC, unprivileged)."""
+    if how == "fsize":
+        import resource
+
+        return [str(c) for c in cmd], lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (size, size))
+    args = ["--mount"] if os.geteuid() == 0 else ["--user", "--map-root-user", "--mount"]
+    probe = subprocess.run(["unshare", *args, "true"], capture_output=True) if shutil.which("unshare") else None
+    if probe is None or probe.returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (no mount namespace)")
+    script = 'mount -t tmpfs -o size=$1 tmpfs "$0" && shift && "$@"; rc=$?; ls -A "$0"; exit $rc'
+    return ["unshare", *args, "sh", "-c", script, str(directory), str(size), *map(str, cmd)], None
+
+
+@pytest.mark.parametrize("how", ["tmpfs", "fsize"])
+def test_recover_into_a_full_disk_leaves_no_part_behind(session_copy: Path, tmp_path: Path, how: str) -> None:
+    path = sorted(session_copy.glob("*.mcap"))[0]
+    part = tmp_path / "t.mcap.part"
+    source = path.read_bytes()[: path.stat().st_size * 2 // 3]  # a killed writer's file
+    part.write_bytes(source)
+    assert valve("recover", part, "--out", tmp_path / "probe.mcap").exit_code == 0
+    probe = (tmp_path / "probe.mcap").read_bytes()
+    summary_start = struct.unpack_from("<Q", probe, len(probe) - 8 - 29 + 9)[0]
+    # Full inside the summary: its last, small writes wait in the file's buffer, and the close fails too.
+    size = (summary_start // 4096 + 1) * 4096
+    assert size < len(probe)
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    target = disk / "t.recovered.mcap"
+    cmd, limit = _full_disk_cmd(disk, size, [VALVE, "recover", part, "--out", target], how)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=WAIT_S, cwd=ROOT, preexec_fn=limit)
+    text = proc.stdout + proc.stderr
+    listed = [line for line in proc.stdout.splitlines() if line.startswith("t.recovered")]
+    assert listed == [] and list(disk.iterdir()) == [], text  # tmpfs: `ls -A` inside the mount; fsize: here
+    assert proc.returncode == 2, text
+    assert f"{target}: cannot write it" in text and "Traceback" not in text
+    assert part.read_bytes() == source  # the source is untouched

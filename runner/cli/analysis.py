@@ -163,8 +163,14 @@ def inspect(
             err.print(f"[red]error:[/] {escape(str(e.path))}: {escape(e.reason)}")
             failed = True
             continue
-        state = "[yellow]truncated[/]: " + escape(log.truncation_reason) if log.truncated else "complete"
-        console.print(f"[bold]{escape(str(log.path))}[/]  {log.bytes_read:,} bytes, {state}")
+        if log.truncated:
+            state = "[yellow]truncated[/]: " + escape(log.truncation_reason)
+        elif log.summary_problem:
+            state = (f"data whole, [yellow]summary damaged[/]: {escape(log.summary_problem)} "
+                     f"(`valve recover {escape(str(path))}` writes a whole copy)")  # fmt: skip
+        else:
+            state = "complete"
+        console.print(f"[bold]{escape(str(log.path))}[/]  {log.bytes_read:,} bytes, {state}", soft_wrap=True)
         console.print(f"duration {log.duration_s:.3f} s (log times), {log.n_messages:,} messages")
         t = Table(title_justify="left")
         for h in ("topic", "schema", "messages", "rate (Hz)"):

@@ -195,15 +195,16 @@ def recover_cmd(
         rec = recover(file, out)
     except RecoverError as exc:
         fail(str(exc))
-    except OSError as exc:
-        fail(f"{file}: {exc}")
+    except OSError as exc:  # reading FILE (writing is RecoverError)
+        fail(f"{file}: {exc.strerror or exc}")
     if rec.complete:
         console.print(f"nothing to recover: {file} is a complete MCAP (it has its footer); nothing written")
         return
     topics = ", ".join(f"{n} {t}" for t, n in sorted(rec.messages.items()))
     console.print(f"[green]recovered[/] {rec.total} message(s) of trial {rec.trial_id} → {rec.output}")
     console.print(f"  {topics or 'no messages'}; metadata: {', '.join(rec.metadata)}")
-    console.print(f"  reading stopped at: {escape(rec.stopped_at)}")
+    console.print(f"  {'reading stopped at' if rec.data_lost else 'what was wrong'}: {escape(rec.stopped_at)}",
+                  soft_wrap=True)  # fmt: skip
 
 
 def register(app: typer.Typer) -> None:
