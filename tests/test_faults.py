@@ -371,6 +371,104 @@ def test_a_summary_with_a_changed_byte_fails_its_crc(session_copy: Path, tmp_pat
 # 4. Damaged session files ------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("text", ["[]", "42", "null", '"s"'])
+def test_a_session_json_that_is_not_an_object_is_named_and_nothing_changes(session_copy: Path, text: str) -> None:
+    (session_copy / "session.json").write_text(text)
+    before = snapshot(session_copy)
+    for args in (["status", session_copy], ["status", session_copy, "--json"], ["resume", session_copy, "--yes"]):
+        res = valve(*args)
+        assert res.exit_code == 2, res.output
+        assert f"{session_copy / 'session.json'}: not a JSON object" in res.output
+        no_traceback(res)
+    assert snapshot(session_copy) == before
+
+
+def test_a_session_json_with_a_mistyped_key_is_named(session_copy: Path) -> None:
+    meta = json.loads((session_copy / "session.json").read_text())
+    (session_copy / "session.json").write_text(json.dumps({**meta, "trials": "A_tx+0_ty-15_r0"}))
+    before = snapshot(session_copy)
+    res = valve("resume", session_copy, "--yes")
+    assert res.exit_code == 2 and "session.json: trials" in res.output and "list" in res.output, res.output
+    assert snapshot(session_copy) == before
+
+
+def _damage_line(out: Path, line_no: int, raw: bytes) -> None:
+    lines = (out / "journal.jsonl").read_bytes().split(b"\n")
+    lines[line_no - 1] = raw
+    (out / "journal.jsonl").write_bytes(b"\n".join(lines))
+
+
+@pytest.mark.parametrize("raw", [b"7", b"null", b'{"trial_id": "x", "state": "fin\xe9ished"}', b'{"trial_id": [1]}'])
+def test_a_damaged_journal_line_is_named_skipped_by_status_and_refused_by_resume(
+    session_copy: Path, raw: bytes
+) -> None:
+    out = session_copy
+    trials = json.loads((out / "session.json").read_text())["trials"]
+    _damage_line(out, 2, raw)  # the second trial's "planned" line
+    before = snapshot(out)
+    journal = out / "journal.jsonl"
+
+    res = valve("status", out)
+    assert res.exit_code == 1, res.output  # shown, but not everything could be read
+    assert f"{journal} line 2" in res.output and "skipped" in res.output
+    assert all(t in res.output for t in trials) and "2 finished" in res.output  # the rest of the journal holds
+    res = valve("status", out, "--json")
+    assert res.exit_code == 1 and json.loads(res.stdout)["journal_problems"][0]["line"] == 2
+
+    res = valve("resume", out, "--yes")
+    assert res.exit_code == 2, res.output
+    assert f"{journal} line 2" in res.output
+    no_traceback(res)
+    assert snapshot(out) == before
+
+
+def test_a_torn_last_line_is_warned_about_and_the_next_line_starts_on_its_own(one_left: Path) -> None:
+    out = one_left
+    journal = out / "journal.jsonl"
+    n = len(journal.read_bytes().splitlines())
+    with open(journal, "ab") as f:
+        f.write(b'{"utc": "2026-01-01T00:00:00.000Z", "trial_id": "A_tx+0_ty-1')  # a crash mid-write
+    res = valve("status", out)
+    assert res.exit_code == 0 and f"{journal} line {n + 1}" in res.output and "torn" in res.output, res.output
+    res = valve("resume", out, "--yes")
+    assert res.exit_code == 0, res.output
+    assert "torn" in res.output
+    lines = journal.read_bytes().splitlines()
+    assert all(json.loads(line) for line in lines[n + 1 :])  # every line appended after it is whole
+    assert len(Journal(journal).read()[1]) == 1  # and only the torn one is damaged
+
+
+def _read_only_cmd(directory: Path, cmd: list[object]) -> list[str]:
+    """`cmd` with `directory` read-only: by its mode for a user, by a read-only bind mount for root."""
+    if os.geteuid() != 0:
+        directory.chmod(0o555)
+        return [str(c) for c in cmd]
+    if not shutil.which("unshare"):
+        pytest.skip("root needs unshare(1) to make a read-only directory")
+    probe = subprocess.run(["unshare", "--mount", "true"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip(f"cannot make a mount namespace: {probe.stderr.decode().strip()}")
+    script = 'mount --bind "$0" "$0" && mount -o remount,bind,ro "$0" "$0" && exec "$@"'
+    return ["unshare", "--mount", "sh", "-c", script, str(directory), *map(str, cmd)]
+
+
+def test_resume_on_a_read_only_session_directory_says_so_and_changes_nothing(one_left: Path) -> None:
+    out = one_left
+    before = snapshot(out)
+    try:
+        proc = subprocess.run(_read_only_cmd(out, [VALVE, "resume", out, "--yes"]), capture_output=True,
+                              text=True, timeout=WAIT_S, cwd=ROOT)  # fmt: skip
+    finally:
+        out.chmod(0o755)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 2, text
+    assert str(out) in text and ("read-only" in text or "not writable" in text) and "Traceback" not in text
+    assert snapshot(out) == before
+
+
+# 5. The protocol's name ------------------------------------------------------------------------------------
+
+
 def _full_disk_cmd(
     directory: Path, size: int, cmd: list[object], how: str
 ) -> tuple[list[str], Callable[[], None] | None]:

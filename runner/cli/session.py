@@ -2,7 +2,10 @@
 
 valve status DIR [--json]          the grid, each trial's state, attempts, reason and log
 valve resume DIR [--yes] ...       re-run the trials that did not finish (same protocol, same rig kind)
-valve recover FILE [--out PATH]    salvage a killed writer's *.mcap.part into a readable MCAP
+valve recover FILE [--out PATH]    salvage a killed writer's *.mcap.part (or a damaged log) into a readable MCAP
+
+A damaged session file is named with its line and nothing is changed (exit 2); `valve status` shows
+what the rest of a damaged journal says and exits 1.
 """
 
 from __future__ import annotations
@@ -26,12 +29,13 @@ from runner.cli.run import (
     fail,
     plan_prompt,
 )
-from runner.cli.ui import console
+from runner.cli.ui import console, err_console
 from runner.lab.interrupt import Interrupts
-from runner.lab.journal import FINISHED, PLANNED
+from runner.lab.journal import FINISHED, PLANNED, Damage
 from runner.lab.session import (
     Session,
     SessionError,
+    check_journal,
     holder,
     open_session,
     pending_trials,
@@ -68,6 +72,7 @@ def resume(
     with console_logging():
         try:
             session = read_session(directory)
+            _warn_damage(session, check_journal(session))
             protocol = session_protocol(session, protocol_path)
             given = {
                 "driver": "sim" if sim else ("hardware" if robot else None),
@@ -136,11 +141,13 @@ def status(
     directory: Path = _DIR,
     as_json: bool = typer.Option(False, "--json", help="Print the session and its trials as one JSON object."),
 ) -> None:
-    """Show the session's grid with each trial's state."""
+    """Show the session's grid with each trial's state (exit 1 when a damaged journal line was skipped)."""
     try:
         session = read_session(directory)
     except SessionError as exc:
         fail(str(exc))
+    _warn_damage(session, session.damage, stream=err_console if as_json else console)
+    code = 1 if any(not d.torn for d in session.damage) else 0
     rows = _status_rows(session)
     pid = holder(session.directory)
     m = session.meta
@@ -158,8 +165,10 @@ def status(
             "git_revision",
             "hostname",
         )
-        typer.echo(json.dumps({**{k: m.get(k) for k in keys}, "running_pid": pid, "counts": counts, "trials": rows}))
-        return
+        problems = [{"line": d.line, "reason": d.reason, "torn": d.torn} for d in session.damage]
+        typer.echo(json.dumps({**{k: m.get(k) for k in keys}, "running_pid": pid, "counts": counts, "trials": rows,
+                               "journal_problems": problems}))  # fmt: skip
+        raise typer.Exit(code)
     rig = f"{m.get('driver')}/{m.get('sensor', 'sim')}"
     sha = m.get("protocol_sha256", "")[:12]
     console.print(
@@ -184,6 +193,13 @@ def status(
     left = len(rows) - counts.get(FINISHED, 0)
     if left and not pid:
         console.print(f"{left} trial(s) left: `valve resume {session.directory}`")
+    raise typer.Exit(code)
+
+
+def _warn_damage(session: Session, damage: list[Damage], stream=console) -> None:
+    for d in damage:
+        stream.print(f"[yellow]warning:[/] {escape(d.describe(session.journal.path))}; skipped",
+                     soft_wrap=True, highlight=False)  # fmt: skip
 
 
 def recover_cmd(

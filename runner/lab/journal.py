@@ -7,6 +7,11 @@ trial is concerned, its id in `trial`. A trial's state is its last state line; `
 every planned trial whose state is not "finished".
 
 Lines are appended with O_APPEND in one write each, so the pool's worker processes may append too.
+
+Reading never stops at a bad line: a line that cannot be used (not UTF-8, not JSON, not an object, a
+known key that is not a string) is skipped and returned as a `Damage` naming its line, so every reader
+can say so. The last line cut by a crash mid-write is `torn`; the next append starts on a new line, so it
+never damages a second one.
 """
 
 from __future__ import annotations
@@ -29,6 +34,39 @@ def utc_now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"
 
 
+_TEXT_KEYS = ("utc", "trial_id", "state", "reason", "path", "trial", "kind", "answer", "valve", "case")
+
+
+@dataclass(frozen=True)
+class Damage:
+    """A journal line that was skipped, and why."""
+
+    line: int  # 1-based
+    reason: str
+    torn: bool = False  # the file's last line, without its newline: cut short by a crash mid-write
+
+    def describe(self, path: Path) -> str:
+        return f"{path} line {self.line}: {self.reason}"
+
+
+def _parse_line(raw: bytes) -> dict | str:
+    """The line's object, or why it cannot be used."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at column {exc.start + 1})"
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        return f"not JSON ({exc.msg} at column {exc.colno})"
+    if not isinstance(value, dict):
+        return f"not a JSON object ({json.dumps(value)[:40]})"
+    for key in _TEXT_KEYS:
+        if key in value and not isinstance(value[key], str):
+            return f"{key} is not a string ({json.dumps(value[key])[:40]})"
+    return value
+
+
 class Journal:
     """Append-only JSON lines, each fsynced before the call returns: a crash loses nothing written."""
 
@@ -38,24 +76,38 @@ class Journal:
     def append(self, trial_id: str, state: str, reason: str = "", **extra: object) -> None:
         line = json.dumps({"utc": utc_now(), "trial_id": trial_id, "state": state, "reason": reason, **extra})
         data = (line + "\n").encode("utf-8")
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)  # read: its last byte
         try:
+            size = os.fstat(fd).st_size
+            if size and os.pread(fd, 1, size - 1) != b"\n":  # a torn last line: do not join it
+                data = b"\n" + data
             os.write(fd, data)
             os.fsync(fd)
         finally:
             os.close(fd)
 
-    def entries(self) -> list[dict]:
+    def read(self) -> tuple[list[dict], list[Damage]]:
+        """The usable lines' objects, in order, and the lines that were skipped (OSError if unreadable)."""
         if not self.path.exists():
-            return []
-        out = []
-        for line in self.path.read_text(encoding="utf-8").splitlines():
-            if line.strip():
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:  # a torn last line from a crash: everything before it holds
-                    continue
-        return out
+            return [], []
+        data = self.path.read_bytes()
+        lines = data.split(b"\n")
+        out: list[dict] = []
+        damage: list[Damage] = []
+        for n, raw in enumerate(lines, 1):
+            if not raw.strip():
+                continue
+            parsed = _parse_line(raw)
+            if isinstance(parsed, dict):
+                out.append(parsed)
+            elif n == len(lines):  # after the last newline: a write the crash cut short
+                damage.append(Damage(n, f"torn: cut short by a crash mid-write ({parsed})", torn=True))
+            else:
+                damage.append(Damage(n, parsed))
+        return out, damage
+
+    def entries(self) -> list[dict]:
+        return self.read()[0]
 
     def trial_states(self) -> dict[str, TrialState]:
         return trial_states(self.entries())

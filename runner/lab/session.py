@@ -53,6 +53,7 @@ from runner.lab.journal import (
     SESSION_STARTED,
     SESSION_STOPPED,
     STARTED,
+    Damage,
     Journal,
     TrialState,
     trial_states,
@@ -280,6 +281,7 @@ class Session:
     meta: dict[str, Any]
     journal: Journal
     lock: SessionLock | None = None
+    damage: list[Damage] = field(default_factory=list)  # journal lines skipped when it was read
 
     @property
     def name(self) -> str:
@@ -347,16 +349,56 @@ def create_session(out_dir: Path, protocol: Protocol, trials: list[Trial], spec:
     return Session(out_dir, meta, journal, lock)
 
 
+# session.json's keys: (type, what the message says it must be). protocol_path and protocol_sha256 are required.
+_META_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "format": (int, "an integer"),
+    "protocol": (str, "a string"),
+    "protocol_path": (str, "a string"),
+    "protocol_sha256": (str, "a string"),
+    "overrides": (list, "a list of strings"),
+    "driver": (str, "a string"),
+    "sensor": (str, "a string"),
+    "rig": (dict, "an object"),
+    "limit": (int, "an integer"),
+    "trials": (list, "a list of strings"),
+    "log_schema_version": (str, "a string"),
+    "created_utc": (str, "a string"),
+}
+
+
+def _check_meta(path: Path, meta: object) -> dict[str, Any]:
+    if not isinstance(meta, dict):
+        raise SessionError(f"{path}: not a JSON object (it holds {json.dumps(meta)[:40]}): the session file is "
+                           "damaged; valve writes it once, when the session is made")  # fmt: skip
+    for key in ("protocol_path", "protocol_sha256"):
+        if key not in meta:
+            raise SessionError(f"{path}: {key} is missing: not a session file valve wrote")
+    for key, (kind, what) in _META_KEYS.items():
+        value = meta.get(key)
+        bad = key in meta and (isinstance(value, bool) or not isinstance(value, kind))
+        if not bad and what == "a list of strings":
+            bad = not all(isinstance(v, str) for v in value or [])
+        if bad:
+            raise SessionError(f"{path}: {key} must be {what}, got {json.dumps(value)[:60]}")
+    return meta
+
+
 def read_session(directory: Path) -> Session:
-    """session.json and the journal, checked, without locking (for `valve status`)."""
+    """session.json and the journal, checked, without locking (for `valve status`). The journal's damaged
+    lines are skipped and listed in `Session.damage`."""
     directory = Path(directory)
     path = directory / SESSION_FILE
     if not path.is_file():
         raise SessionError(f"{directory} is not a session directory (no {SESSION_FILE}); `valve run` makes one")
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
+        meta = _check_meta(path, json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, ValueError) as exc:  # ValueError: invalid JSON, or bytes that are not UTF-8
         raise SessionError(f"{path}: unreadable: {exc}") from None
+    journal = Journal(directory / JOURNAL_FILE)
+    try:
+        entries, damage = journal.read()
+    except OSError as exc:
+        raise SessionError(f"{journal.path}: unreadable: {exc.strerror or exc}") from None
     fmt = meta.get("format", SESSION_FORMAT)  # sessions from before the format key are format 1
     if fmt != SESSION_FORMAT:
         raise SessionError(f"{path}: session format {fmt!r} is not one this release reads ({SESSION_FORMAT}); "
@@ -368,14 +410,41 @@ def read_session(directory: Path) -> Session:
                            f"({record.LOG_SCHEMA_VERSION}): resuming would mix formats in one session")  # fmt: skip
     if "trials" not in meta:  # an older session: the plan is in the journal
         meta["trials"] = list(dict.fromkeys(
-            e["trial_id"] for e in Journal(directory / JOURNAL_FILE).entries() if e.get("state") == PLANNED
+            e["trial_id"] for e in entries if e.get("state") == PLANNED and e.get("trial_id")
         ))  # fmt: skip
-    return Session(directory, meta, Journal(directory / JOURNAL_FILE))
+    return Session(directory, meta, journal, damage=damage)
+
+
+def check_journal(session: Session) -> list[Damage]:
+    """Refuse to run on a journal with a damaged line (something other than valve wrote it: resuming on a
+    guess could run a trial twice, or not at all); a torn last line, what a crash leaves, is returned to be
+    warned about."""
+    bad = [d for d in session.damage if not d.torn]
+    if bad:
+        lines = "; ".join(d.describe(session.journal.path) for d in bad[:3]) + ("; …" if len(bad) > 3 else "")
+        raise SessionError(
+            f"{lines}. The journal is the session's record and valve did not write that: look at the line, "
+            f"repair or remove it (keep a copy), then resume; `valve status {session.directory}` shows the rest"
+        )
+    return list(session.damage)
+
+
+def check_writable(directory: Path) -> None:
+    """Resuming writes the journal, the lock and the logs in DIR: say so before anything, if it cannot."""
+    directory = Path(directory)
+    if os.statvfs(directory).f_flag & os.ST_RDONLY:
+        raise SessionError(f"{directory} is on a read-only file system: resuming writes its journal and logs there")
+    for path in (directory, directory / JOURNAL_FILE, directory / LOCK_FILE):
+        if path.exists() and not os.access(path, os.W_OK):
+            raise SessionError(f"{path} is not writable (permission denied): resuming writes the journal, the "
+                               "lock and the logs there")  # fmt: skip
 
 
 def open_session(directory: Path) -> Session:
-    """`read_session`, locked for running."""
+    """`read_session`, checked for running (`check_journal`, `check_writable`) and locked."""
     session = read_session(directory)
+    check_journal(session)
+    check_writable(session.directory)
     session.lock = SessionLock(session.directory).acquire()
     return session
 
