@@ -27,6 +27,7 @@ _MISSING = dataclasses.MISSING
 _NO_VALUE = object()
 _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 _MAX_TILT_DEG = 45.0  # |n| <= 1: beyond this the gripper could not have grasped the valve at all
+_MAX_DURATION_S = 3600.0  # a trial's correction budget: the paper's take 47 s; more is a typo (1e9 s is 32 years)
 _GEN3_MAX_JOINT_SPEED_RAD_S = 1.22  # joints 5–7: 70 °/s, the slowest of the arm's limits
 
 
@@ -106,11 +107,11 @@ def _one_of(*choices: object) -> _Rule:
 
 
 _NONZERO = _Rule(lambda v: v != 0, "must not be 0")
-_NONEMPTY = _Rule(lambda v: v != "", "must not be empty")
 _SAFE = _Rule(
     lambda v: _SAFE_NAME.fullmatch(v) is not None,
     "must be a filesystem-safe name: letters, digits, '_', '.', '+', '-', not starting with '.', '+' or '-'",
 )
+_SAFE_STEM = _Rule(_SAFE.test, f"{_SAFE.reason} (it names the session directory, runs/<name>-<utc>)")
 _TILT = _within(-_MAX_TILT_DEG, _MAX_TILT_DEG, "degrees")
 _N = _within(-1.0, 1.0, "|n| <= 1 is a tilt of at most 45°")
 
@@ -145,7 +146,7 @@ class ControllerConfig:
     """The haptic update law (eq. 14) and its loop."""
 
     beta: float = _param("float", _MISSING, _gt(0.0, "rad/(N·m·s)"))  # rotational admittance
-    duration_s: float = _param("float", _MISSING, _gt(0.0))
+    duration_s: float = _param("float", _MISSING, _gt(0.0), _le(_MAX_DURATION_S, "an hour of correction per trial"))
     spin_rate_rad_s: float = _param("float", 1.0, _NONZERO)  # ω^G of the last joint
     rate_hz: int = _param("int", 100, _within(1, 1000))
     # Rotational admittance policy (docs/admittance.md): "constant" is the paper's β; "rate-limited"
@@ -326,7 +327,7 @@ _GRID_KEYS = ("tilt_x0_deg", "tilt_y0_deg")
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class _Header:
-    name: str = _param("str", _MISSING, _NONEMPTY)
+    name: str = _param("str", _MISSING, _SAFE_STEM)
     description: str = _param("str", "")
     seed: int = _param("int", 0, _ge(0))
     repetitions: int = _param("int", 1, _ge(1))

@@ -30,6 +30,7 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from analysis import load_log
+from protocols.schema import ProtocolError, load_protocol
 from runner.cli import app
 from runner.lab.journal import Journal
 from tests.test_interrupt import wait_for
@@ -467,6 +468,33 @@ def test_resume_on_a_read_only_session_directory_says_so_and_changes_nothing(one
 
 
 # 5. The protocol's name ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["../../x", "/tmp/x", "a/b", ".hidden", ""])
+def test_the_protocol_name_must_be_a_safe_file_name_stem(tmp_path: Path, name: str) -> None:
+    proto = tmp_path / "p.toml"
+    proto.write_text(HARDWARE.read_text().replace('name = "paper-hardware"', f"name = {json.dumps(name)}", 1))
+    with pytest.raises(ProtocolError, match=r"^.*: name = .*: must be a"):
+        load_protocol(proto)
+    work = tmp_path / "cwd"
+    work.mkdir()
+    proc = subprocess.run([str(VALVE), "run", str(proto), "--sim", "--yes", "--limit", "1", *FAST],
+                          capture_output=True, text=True, timeout=WAIT_S, cwd=work)  # fmt: skip
+    assert proc.returncode == 2 and "name" in proc.stdout + proc.stderr
+    assert list(work.iterdir()) == [] and not list(tmp_path.glob("x-*"))
+    assert not list(Path("/tmp").glob("x-2???????-??????"))
+
+
+# 6. The smaller ones --------------------------------------------------------------------------------------
+
+
+def test_a_duration_beyond_the_cap_is_refused_with_the_cap() -> None:
+    # `valve plan` loads the protocol as `valve run` does (a run would, on the old code, never end)
+    res = valve("plan", HARDWARE, "--limit", "1", "--set", "controller.duration_s=1e9")
+    assert res.exit_code == 2 and "controller.duration_s" in res.output and "must be <= 3600" in res.output
+    with pytest.raises(ProtocolError, match=r"controller\.duration_s = 1000000000\.0: must be <= 3600"):
+        load_protocol(HARDWARE, ["controller.duration_s=1e9"])
+    assert load_protocol(HARDWARE, ["controller.duration_s=3600"]).controller.duration_s == 3600
 
 
 def _full_disk_cmd(
