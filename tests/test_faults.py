@@ -497,6 +497,15 @@ def test_a_duration_beyond_the_cap_is_refused_with_the_cap() -> None:
     assert load_protocol(HARDWARE, ["controller.duration_s=3600"]).controller.duration_s == 3600
 
 
+def test_plan_refuses_a_simulated_sensor_rate_that_must_trip(tmp_path: Path) -> None:
+    res = valve("plan", HARDWARE, "--limit", "1", "--set", "sim.sensor_rate_hz=10")
+    assert res.exit_code == 2 and "sim.sensor_rate_hz" in res.output and "sensor_stale_s" in res.output
+    res = valve("run", HARDWARE, "--sim", "--yes", "--out", tmp_path / "s", "--set", "sim.sensor_rate_hz=10")
+    assert res.exit_code == 2 and not (tmp_path / "s").exists()
+    assert valve("plan", HARDWARE, "--limit", "1", "--set", "sim.sensor_rate_hz=100").exit_code == 0
+    assert valve("plan", HARDWARE, "--limit", "1", "--hardware", "--set", "sim.sensor_rate_hz=10").exit_code == 0
+
+
 def _full_disk_cmd(
     directory: Path, size: int, cmd: list[object], how: str
 ) -> tuple[list[str], Callable[[], None] | None]:

@@ -6,7 +6,9 @@ from wherever the arm is, with the same checks, before it moves):
 - joint limits: every one of those poses stays `PLAN_MARGIN_RAD` inside the limits;
 - safety envelope: the correction the law must make (the initial misalignment) is inside
   safety.max_correction_deg, the gripper's spin (joint 7) is inside the joint-speed caps, and, for the
-  dry run's contact model, the peak torque it predicts is inside safety.max_torque_nm.
+  dry run's contact model, the peak torque it predicts is inside safety.max_torque_nm;
+- the dry run's simulated sensor: a sample period (1 / sim.sensor_rate_hz) longer than
+  safety.sensor_stale_s plus a control period trips every trial as stale before its second sample.
 A problem is an error (the run is refused) or a warning (shown, the run may go ahead).
 
 The estimated duration adds up the joint-space moves (the trial's own move law: q̇ = gain·(q_goal − q),
@@ -150,6 +152,7 @@ def _check_envelope(protocol: Protocol, plan: TrialPlan, cap: float, contact_mod
             "to the correction itself"
         )
     if contact_model:
+        _check_sensor_rate(protocol, plan)
         s = protocol.sim
         peak = 2.0 * s.k_n_per_m * s.r_g_m * s.r_v_m * math.tan(math.radians(plan.misalignment_deg))
         if peak >= safety.max_torque_nm:
@@ -157,6 +160,20 @@ def _check_envelope(protocol: Protocol, plan: TrialPlan, cap: float, contact_mod
                 f"the contact model predicts a peak torque of {peak:.3f} N·m, beyond safety.max_torque_nm "
                 f"{safety.max_torque_nm:g}: the dry run would trip"
             )
+
+
+def _check_sensor_rate(protocol: Protocol, plan: TrialPlan) -> None:
+    """The simulated sensor's samples against the staleness check, which runs every control tick."""
+    rate = protocol.sim.sensor_rate_hz
+    if rate <= 0:  # one sample per tick: never stale
+        return
+    period, stale, tick = 1.0 / rate, protocol.safety.sensor_stale_s, 1.0 / protocol.controller.rate_hz
+    what = (f"sim.sensor_rate_hz {rate:g} gives a sample every {period * 1e3:.0f} ms, longer than "
+            f"safety.sensor_stale_s ({stale * 1e3:g} ms)")  # fmt: skip
+    if period > stale + tick:  # some tick between two samples finds the newest one older than the limit
+        plan.errors.append(f"{what} plus a control tick: every trial would trip as stale at its start")
+    elif period > stale:
+        plan.warnings.append(f"{what}: a tick that falls late between two samples trips the trial")
 
 
 def plan_session(protocol: Protocol, trials: list[Trial], *, hardware: bool = False) -> SessionPlan:
