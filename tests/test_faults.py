@@ -33,7 +33,7 @@ from analysis import load_log
 from protocols.schema import ProtocolError, load_protocol
 from runner.cli import app
 from runner.lab.journal import Journal
-from tests.test_interrupt import wait_for
+from tests.test_interrupt import finish, wait_for
 from tests.test_session import finished_logs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -497,6 +497,19 @@ def test_a_duration_beyond_the_cap_is_refused_with_the_cap() -> None:
     assert load_protocol(HARDWARE, ["controller.duration_s=3600"]).controller.duration_s == 3600
 
 
+@pytest.mark.skipif(not LINUX_PROC, reason="counts the workers through /proc")
+def test_jobs_are_capped_at_the_trials_and_the_cores(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    proc = popen([VALVE, "run", HARDWARE, "--sim", "--yes", "--jobs", "64", "--limit", "3", "--out", out, *FAST])
+    wait_for(lambda: list(out.glob("*.mcap*")), "a worker to open its log", proc)
+    cores = len(os.sched_getaffinity(0))
+    workers = children(proc.pid)
+    _PIDS.extend(workers)
+    assert 1 <= len(workers) <= min(3, cores)  # every worker of the pool exists once one runs
+    assert proc.wait(WAIT_S) == 0, finish(proc)
+    assert [e["jobs"] for e in entries(out) if e["state"] == "session_started"] == [min(3, cores)]
+
+
 def test_plan_refuses_a_simulated_sensor_rate_that_must_trip(tmp_path: Path) -> None:
     res = valve("plan", HARDWARE, "--limit", "1", "--set", "sim.sensor_rate_hz=10")
     assert res.exit_code == 2 and "sim.sensor_rate_hz" in res.output and "sensor_stale_s" in res.output
@@ -504,6 +517,27 @@ def test_plan_refuses_a_simulated_sensor_rate_that_must_trip(tmp_path: Path) -> 
     assert res.exit_code == 2 and not (tmp_path / "s").exists()
     assert valve("plan", HARDWARE, "--limit", "1", "--set", "sim.sensor_rate_hz=100").exit_code == 0
     assert valve("plan", HARDWARE, "--limit", "1", "--hardware", "--set", "sim.sensor_rate_hz=10").exit_code == 0
+
+
+def test_resume_reruns_a_finished_trial_whose_log_was_deleted(session_copy: Path) -> None:
+    out = session_copy
+    first, second = json.loads((out / "session.json").read_text())["trials"]
+    (out / f"{first}.mcap").unlink()
+    assert "(missing)" in valve("status", out).output
+    res = valve("resume", out, "--yes")
+    assert res.exit_code == 0, res.output
+    assert f"{first}" in res.output and "nothing to resume" not in res.output
+    assert finished_logs(out) == {first: 1, second: 1}
+    assert [e["trial_id"] for e in entries(out) if e["state"] == "started"] == [first, second, first]
+
+
+def test_session_stopped_does_not_say_every_trial_ran_when_none_finished(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    res = valve("run", HARDWARE, "--sim", "--yes", "--out", out, "--limit", "2", *FAST,
+                "--set", "safety.max_torque_nm=0.05", "--set", "safety.on_trip=continue")  # fmt: skip
+    assert res.exit_code == 1, res.output
+    stopped = [e for e in entries(out) if e["state"] == "session_stopped"][-1]
+    assert stopped["reason"] == "no trial left to run: 0 of 2 finished (2 aborted)"
 
 
 def _full_disk_cmd(

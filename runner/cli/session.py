@@ -37,6 +37,7 @@ from runner.lab.session import (
     SessionError,
     check_journal,
     holder,
+    log_missing,
     open_session,
     pending_trials,
     read_session,
@@ -104,10 +105,15 @@ def _resume_locked(session: Session, protocol, spec, *, yes: bool, jobs: int) ->
     for tid in reconcile(session):
         console.print(f"{tid}: its log finished before the process died; journaled as finished")
     trials = pending_trials(session, protocol)
+    states = session.states()
+    for t in trials:
+        st = states[t.trial_id]
+        if log_missing(session, st):
+            console.print(f"{t.trial_id}: journaled finished, but its log {st.path or t.trial_id + '.mcap'} is gone: "
+                          "it runs again", soft_wrap=True)  # fmt: skip
     if not trials:
         console.print(f"nothing to resume: every trial of {session.directory} finished")
         return 0
-    states = session.states()
     console.print(f"resuming {session.directory}: {len(trials)} of {len(session.trial_ids)} trial(s) left ("
                   + ", ".join(f"{t.trial_id} {states[t.trial_id].state}" for t in trials) + ")")  # fmt: skip
     checked_plan(protocol, trials, spec)
@@ -127,12 +133,11 @@ def _status_rows(session: Session) -> list[dict]:
     for i, (tid, st) in enumerate(session.states().items(), 1):
         d = session.directory
         part = (d / f"{tid}.mcap.part").exists()
-        log_missing = st.state == FINISHED and not (d / (st.path or f"{tid}.mcap")).exists()
         rows.append({
             "index": i, "trial_id": tid, "valve": planned.get(tid, {}).get("valve", ""),
             "case": planned.get(tid, {}).get("case", ""), "state": st.state, "attempts": st.attempts,
             "reason": st.reason, "log": st.path, "part": f"{tid}.mcap.part" if part else "",
-            "log_missing": log_missing,
+            "log_missing": log_missing(session, st),
         })  # fmt: skip
     return rows
 

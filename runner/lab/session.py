@@ -15,7 +15,13 @@ Layout of DIR (docs/runner.md has the formats):
 
 `SessionRunner` runs trials one at a time in this process (any rig, prompts on the terminal, signals
 handled by runner.lab.interrupt), or, for an unattended dry run on the simulated clock, `jobs` at a time in
-worker processes that ignore SIGINT/SIGTERM and poll a shared stop event.
+worker processes (at most one per trial and per core) that ignore SIGINT/SIGTERM, poll a shared stop event,
+die with the parent (runner.lab.interrupt.die_with_parent) and close their copy of the session lock.
+
+A session that cannot be read as valve wrote it (session.json not an object or with a mistyped key, a
+journal line that is not a usable JSON object) is named file by file, line by line (SessionError); `valve
+resume` refuses a damaged journal, except for the torn last line a crash leaves, and a session directory
+it cannot write to, before it changes anything.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import os
 import socket
 import subprocess
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
@@ -505,14 +511,19 @@ def reconcile(session: Session) -> list[str]:
     return found
 
 
+def log_missing(session: Session, st: TrialState) -> bool:
+    """A trial journaled finished whose log is not at its name any more (deleted or moved)."""
+    return st.state == FINISHED and not (session.directory / (st.path or f"{st.trial_id}.mcap")).exists()
+
+
 def pending_trials(session: Session, protocol: Protocol) -> list[Trial]:
-    """The planned trials that did not finish, in plan order."""
+    """The planned trials that did not finish, or finished without their log now, in plan order."""
     by_id = {t.trial_id: t for t in protocol.trials()}
     states = session.states()
     missing = [tid for tid in session.trial_ids if tid not in by_id]
     if missing:
         raise SessionError(f"{session.directory}: planned trials {missing} are not in the protocol")
-    return [by_id[tid] for tid in session.trial_ids if not states[tid].done]
+    return [by_id[tid] for tid in session.trial_ids if not states[tid].done or log_missing(session, states[tid])]
 
 
 def move_aside(directory: Path, trial_id: str) -> list[tuple[str, str]]:
@@ -729,13 +740,13 @@ class SessionRunner:
     def run(self, trials: list[Trial], *, command: str = "run") -> SessionOutcome:
         """Run `trials` in order; returns when they ran, the operator or the rig stopped the session, or a
         first signal asked to stop. A second signal raises (KeyboardInterrupt) once the journal says so."""
-        self.session.journal.append("", SESSION_STARTED, command=command, pid=os.getpid(),
-                                    trials=[t.trial_id for t in trials], rig=self.session.spec.to_json(),
-                                    **provenance())  # fmt: skip
-        out = SessionOutcome()
         executor: Any = self._executor(trials)
+        out = SessionOutcome()
         st = _LoopState(deque(trials))
         try:
+            self.session.journal.append("", SESSION_STARTED, command=command, pid=os.getpid(), jobs=self.jobs,
+                                        trials=[t.trial_id for t in trials], rig=self.session.spec.to_json(),
+                                        **provenance())  # fmt: skip
             while st.queue or st.running:
                 if self.stop.requested and not out.stopped:
                     out.stopped, out.interrupted = self.stop.reason(), True
@@ -757,7 +768,8 @@ class SessionRunner:
             out.stopped, out.interrupted = self.stop.reason(), True
         order = {t.trial_id: i for i, t in enumerate(trials)}
         out.results.sort(key=lambda r: order[r.trial_id])
-        self.session.journal.append("", SESSION_STOPPED, out.stopped or "every trial ran", interrupted=out.interrupted)
+        self.session.journal.append("", SESSION_STOPPED, out.stopped or _all_ran(out.results),
+                                    interrupted=out.interrupted)  # fmt: skip
         return out
 
     def _submit_ready(self, st: _LoopState, executor: Any) -> str:
@@ -820,6 +832,10 @@ class SessionRunner:
         if not parallel:
             self.jobs = 1
             return _Inline(self._run_inline)
+        asked, cores = self.jobs, usable_cores()
+        self.jobs = min(asked, len(trials), cores)  # a worker more than the trials or the cores only waits
+        if asked > cores:
+            self.observer.note(f"{asked} jobs asked: {self.jobs} worker processes (this host gives it {cores} cores)")
         lock = self.session.lock.fileno if self.session.lock is not None else None
         return _Pool(self.jobs, close_fds=() if lock is None else (lock,))
 
@@ -888,6 +904,23 @@ class SessionRunner:
         )  # fmt: skip
         self.observer.finished(r)
         return r
+
+
+def usable_cores() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+def _all_ran(results: list[TrialResult]) -> str:
+    """session_stopped's reason when no trial was left to run: how many finished, and how the rest ended."""
+    done = sum(r.status == FINISHED for r in results)
+    if done == len(results):
+        return "every trial finished"
+    rest = Counter(r.status for r in results if r.status != FINISHED)
+    return f"no trial left to run: {done} of {len(results)} finished (" + ", ".join(
+        f"{n} {status}" for status, n in sorted(rest.items())) + ")"  # fmt: skip
 
 
 def result_row(r: TrialResult) -> dict:
