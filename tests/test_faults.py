@@ -580,3 +580,51 @@ def test_recover_into_a_full_disk_leaves_no_part_behind(session_copy: Path, tmp_
     assert proc.returncode == 2, text
     assert f"{target}: cannot write it" in text and "Traceback" not in text
     assert part.read_bytes() == source  # the source is untouched
+
+
+REPORT_STALLS = textwrap.dedent(
+    """
+    import sys, time
+    from pathlib import Path
+    from runner.cli import app
+    from runner.lab.session import SessionRunner
+
+    marker = Path(sys.argv[1])
+    run = SessionRunner.run
+
+    def run_then_stall_the_terminal(self, *args, **kwargs):
+        outcome = run(self, *args, **kwargs)
+        real = sys.stdout
+
+        class Stalled:  # the report's terminal stops reading (a paused pager, a stalled SSH link)
+            def write(self, text):
+                marker.touch()
+                while True:
+                    time.sleep(0.01)
+
+            def __getattr__(self, name):
+                return getattr(real, name)
+
+        sys.stdout = Stalled()
+        return outcome
+
+    SessionRunner.run = run_then_stall_the_terminal
+    app(sys.argv[2:], prog_name="valve")
+    """
+)
+
+
+def test_a_second_sigterm_during_the_parallel_runs_report_exits_143(tmp_path: Path) -> None:
+    script = tmp_path / "stall.py"
+    script.write_text(REPORT_STALLS)
+    out, marker = tmp_path / "s", tmp_path / "reporting"
+    proc = popen([sys.executable, script, marker, "run", HARDWARE, "--sim", "--yes", "--jobs", "2", "--limit", "6",
+                  "--out", out], start_new_session=True)  # fmt: skip
+    wait_for(lambda: started(out, 2), "two trials running in the pool", proc)
+    os.kill(proc.pid, signal.SIGTERM)
+    wait_for(marker.exists, "the report to start (and its terminal to stall)", proc)
+    os.kill(proc.pid, signal.SIGTERM)
+    text = finish(proc)
+    assert proc.returncode == 143, text
+    stopped = [e for e in entries(out) if e["state"] == "session_stopped"]
+    assert stopped[-1]["reason"] == "interrupted by the operator (SIGTERM)"

@@ -297,7 +297,10 @@ def execute(
             soft_wrap=True,
         )
         return irq.exit_code
-    return _report(session, trials, outcome, irq, time.perf_counter() - wall0)
+    try:
+        return _report(session, trials, outcome, irq, time.perf_counter() - wall0)
+    except KeyboardInterrupt:  # a second signal while the report printed: the session had ended already
+        return irq.exit_code
 
 
 def _report(session: Session, trials: list[Trial], outcome: SessionOutcome, irq: Interrupts, wall_s: float) -> int:
