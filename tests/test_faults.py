@@ -436,7 +436,13 @@ def test_a_torn_last_line_is_warned_about_and_the_next_line_starts_on_its_own(on
     assert "torn" in res.output
     lines = journal.read_bytes().splitlines()
     assert all(json.loads(line) for line in lines[n + 1 :])  # every line appended after it is whole
-    assert len(Journal(journal).read()[1]) == 1  # and only the torn one is damaged
+    assert json.loads(lines[n + 1])["state"] == "torn_line" and json.loads(lines[n + 1])["line"] == n + 1
+    (damage,) = Journal(journal).read()[1]  # only the torn one is damaged, and it is still known as torn
+    assert damage.line == n + 1 and damage.torn
+    res = valve("status", out)
+    assert res.exit_code == 0 and "torn" in res.output, res.output
+    res = valve("resume", out, "--yes")
+    assert res.exit_code == 0 and "nothing to resume" in res.output, res.output
 
 
 def _read_only_cmd(directory: Path, cmd: list[object]) -> list[str]:

@@ -10,8 +10,9 @@ Lines are appended with O_APPEND in one write each, so the pool's worker process
 
 Reading never stops at a bad line: a line that cannot be used (not UTF-8, not JSON, not an object, a
 known key that is not a string) is skipped and returned as a `Damage` naming its line, so every reader
-can say so. The last line cut by a crash mid-write is `torn`; the next append starts on a new line, so it
-never damages a second one.
+can say so. The last line cut by a crash mid-write is `torn`. The next append starts on a new line, so it
+never damages a second one, after a `torn_line` line naming it: the journal keeps saying that the damaged
+line is a crash's (a warning), not something else's (which `valve resume` refuses).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ TRIAL_STATES = (PLANNED, STARTED, FINISHED, ABORTED, FAILED)
 PROMPT, ANSWER = "prompt", "answer"  # an operator prompt asked, and its answer
 MOVED_ASIDE = "moved_aside"  # a stale log of an earlier attempt renamed before a re-run
 SESSION_STARTED, SESSION_STOPPED = "session_started", "session_stopped"  # trial_id ""
+TORN_LINE = "torn_line"  # trial_id "": the line `line` before it was cut short by a crash mid-write
 
 
 def utc_now() -> str:
@@ -79,8 +81,11 @@ class Journal:
         fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)  # read: its last byte
         try:
             size = os.fstat(fd).st_size
-            if size and os.pread(fd, 1, size - 1) != b"\n":  # a torn last line: do not join it
-                data = b"\n" + data
+            if size and os.pread(fd, 1, size - 1) != b"\n":  # a torn last line: do not join it; say so
+                n = os.pread(fd, size, 0).count(b"\n") + 1
+                torn = {"utc": utc_now(), "trial_id": "", "state": TORN_LINE, "line": n,
+                        "reason": f"line {n} was cut short by a crash mid-write"}  # fmt: skip
+                data = b"\n" + (json.dumps(torn) + "\n").encode("utf-8") + data
             os.write(fd, data)
             os.fsync(fd)
         finally:
@@ -94,16 +99,20 @@ class Journal:
         lines = data.split(b"\n")
         out: list[dict] = []
         damage: list[Damage] = []
+        torn_lines = set()
         for n, raw in enumerate(lines, 1):
             if not raw.strip():
                 continue
             parsed = _parse_line(raw)
             if isinstance(parsed, dict):
                 out.append(parsed)
-            elif n == len(lines):  # after the last newline: a write the crash cut short
-                damage.append(Damage(n, f"torn: cut short by a crash mid-write ({parsed})", torn=True))
+                if parsed.get("state") == TORN_LINE and isinstance(parsed.get("line"), int):
+                    torn_lines.add(parsed["line"])
             else:
                 damage.append(Damage(n, parsed))
+        last = len(lines)  # after the last newline: a write the crash cut short, if anything
+        damage = [Damage(d.line, f"torn: cut short by a crash mid-write ({d.reason})", torn=True)
+                  if d.line == last or d.line in torn_lines else d for d in damage]  # fmt: skip
         return out, damage
 
     def entries(self) -> list[dict]:
