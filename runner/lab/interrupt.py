@@ -13,8 +13,8 @@ The handler only sets attributes and raises: no locks, no I/O, nothing that coul
 Worker processes of the dry run's pool ignore both signals (`ignore_in_worker`); a terminal's Ctrl-C
 reaches the whole process group, and only the parent decides what a signal means. Since they ignore
 SIGTERM, they must not outlive the parent: `die_with_parent` arms Linux's parent-death signal (SIGKILL)
-and, everywhere, a thread that ends the worker once its parent pid changes (the parent died, the worker
-was re-parented).
+and, everywhere, a thread that ends the worker once its parent is gone (re-parented, or no longer
+running).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any
 
@@ -142,28 +143,50 @@ def ignore_in_worker() -> None:
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether `pid` is a running process. A zombie is not: it ended, and only its parent may reap it."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # another user's process: it exists
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True  # no /proc: kill(pid, 0) said it exists
+    return stat[stat.rindex(")") + 2 :][:1] not in ("Z", "X")
+
+
 def die_with_parent(parent_pid: int, *, poll_s: float = 0.25) -> None:
     """Pool-worker initializer: end this process (SIGKILL) when `parent_pid` ends, even by SIGKILL.
 
-    Linux delivers the parent-death signal when the thread that forked this process exits: the pool
-    forks its workers from the thread that runs the session. The parent-pid watch covers the other
+    On Linux the kernel sends the parent-death signal when the thread that forked this process exits
+    (the session's, or a fork server's, which ends with the session); `watch_parent` covers the other
     systems, and a parent that died before the signal was armed."""
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):  # no libc or no prctl: the watch still runs
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-    if os.getppid() != parent_pid:  # already orphaned: the signal was armed too late to fire
-        os.kill(os.getpid(), signal.SIGKILL)
     watch_parent(parent_pid, poll_s=poll_s)
 
 
 def watch_parent(parent_pid: int, *, poll_s: float = 0.25) -> threading.Thread:
-    """A daemon thread that SIGKILLs this process once its parent is no longer `parent_pid` (portable)."""
+    """A daemon thread that SIGKILLs this process once `parent_pid` has ended: this process was given to
+    another parent, or `parent_pid` is no longer running (portable; `parent_pid` need not have forked it)."""
+    forked_by = os.getppid()
+
+    def gone() -> bool:
+        return os.getppid() != forked_by or not pid_alive(parent_pid)
 
     def watch() -> None:
-        while os.getppid() == parent_pid:
+        while not gone():
             time.sleep(poll_s)
         os.kill(os.getpid(), signal.SIGKILL)  # as the parent-death signal: no cleanup, the .part log stays
 
+    if gone():  # it died before the watch began
+        os.kill(os.getpid(), signal.SIGKILL)
     thread = threading.Thread(target=watch, name="valve-parent-watch", daemon=True)
     thread.start()
     return thread

@@ -50,7 +50,7 @@ from protocols import record
 from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
 from runner import __version__
 from runner.lab.devices import Rig, RigNotReady, RigSpec, SimRig, TrialDevices, build_sim
-from runner.lab.interrupt import NoInterrupts, die_with_parent, ignore_in_worker
+from runner.lab.interrupt import NoInterrupts, die_with_parent, ignore_in_worker, pid_alive
 from runner.lab.journal import (
     FAILED,
     FINISHED,
@@ -142,23 +142,6 @@ def _fsync_dir(directory: Path) -> None:
 
 
 _LOCK_WAIT_S = 5.0  # how long to wait for another valve process that is taking the lock right now
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether `pid` is a running process. A zombie is not: it ended, and only its parent may reap it."""
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass  # another user's process: it exists
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return True  # no /proc: kill(pid, 0) said it exists
-    return stat[stat.rindex(")") + 2 :][:1] not in ("Z", "X")
 
 
 def _lock_pid(fd: int) -> int | None:
