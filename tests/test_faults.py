@@ -153,7 +153,7 @@ def one_left(tmp_path: Path) -> Path:
 @pytest.mark.skipif(not LINUX_PROC, reason="finds the workers through /proc")
 def test_workers_die_with_a_sigkilled_parent_and_resume_is_not_blocked(tmp_path: Path) -> None:
     out = tmp_path / "s"
-    proc = popen([VALVE, "run", HARDWARE, "--sim", "--yes", "--jobs", "2", "--limit", "6", "--out", out],
+    proc = popen([VALVE, "run", HARDWARE, "--sim", "--yes", "--jobs", "2", "--limit", "3", "--out", out],
                  start_new_session=True)  # fmt: skip
     wait_for(lambda: started(out, 2), "two trials running in the pool", proc)
     workers = wait_for(lambda: children(proc.pid) if len(children(proc.pid)) == 2 else [], "two workers", proc)
