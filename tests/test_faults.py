@@ -33,6 +33,7 @@ from analysis import load_log
 from protocols.schema import ProtocolError, load_protocol
 from runner.cli import app
 from runner.lab.journal import Journal
+from runner.lab.plan import plan_session
 from tests.test_interrupt import finish, wait_for
 from tests.test_session import finished_logs
 
@@ -522,7 +523,8 @@ def test_plan_refuses_a_simulated_sensor_rate_that_must_trip(tmp_path: Path) -> 
     res = valve("run", HARDWARE, "--sim", "--yes", "--out", tmp_path / "s", "--set", "sim.sensor_rate_hz=10")
     assert res.exit_code == 2 and not (tmp_path / "s").exists()
     assert valve("plan", HARDWARE, "--limit", "1", "--set", "sim.sensor_rate_hz=100").exit_code == 0
-    assert valve("plan", HARDWARE, "--limit", "1", "--hardware", "--set", "sim.sensor_rate_hz=10").exit_code == 0
+    slow = load_protocol(HARDWARE, ["sim.sensor_rate_hz=10"])  # the real box's rate is not the simulation's
+    assert plan_session(slow, slow.trials()[:1], hardware=True).ok
 
 
 def test_resume_reruns_a_finished_trial_whose_log_was_deleted(session_copy: Path) -> None:
