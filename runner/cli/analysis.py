@@ -3,7 +3,7 @@
 runner/cli/__init__.py wires these in with `analysis.register(app)`. The library (analysis/) returns
 values; this module renders them with rich. Bad input (a missing path, a file that is not MCAP, a
 log without "trial" metadata) is reported by file name with a non-zero exit, never a traceback;
-the other files are still analysed.
+the other files are still analysed and the report written.
 """
 
 from __future__ import annotations
@@ -19,8 +19,11 @@ from rich.table import Table
 
 from runner.cli import ui
 
-# Exit codes: 0 every input analysed; 1 some input skipped (bad file, missing path) or no trial at all.
+# `valve analyze`: 0 every input analysed; 1 some input skipped (a bad file, a missing path), the rest
+# analysed and written; 2 nothing could be analysed (or --out cannot take the report).
+# `valve inspect`: 1 for a file it cannot read as a trial log.
 EXIT_BAD_INPUT = 1
+EXIT_SKIPPED, EXIT_NOTHING = 1, 2
 
 
 def _consoles() -> tuple[Console, Console]:
@@ -85,7 +88,7 @@ def analyze(
         raise typer.BadParameter(f"must be a number >= 0 s, got {hold}", param_hint="--hold")
     if out.exists() and not out.is_dir():
         err.print(f"[red]error:[/] {escape(str(out))}: --out exists and is not a directory")
-        raise typer.Exit(EXIT_BAD_INPUT)
+        raise typer.Exit(EXIT_NOTHING)
 
     progress = Progress(
         TextColumn("[progress.description]{task.description}"),
@@ -116,7 +119,7 @@ def analyze(
             report = write_report(out, analysis, include_truncated=include_truncated, figures=figures)
         except OSError as e:
             err.print(f"[red]error:[/] cannot write the report: {escape(str(e))}")
-            raise typer.Exit(EXIT_BAD_INPUT) from None
+            raise typer.Exit(EXIT_NOTHING) from None
 
     for s in analysis.skipped:
         err.print(f"[red]error:[/] {escape(str(s.path))}: {escape(s.reason)} (skipped)")
@@ -140,9 +143,11 @@ def analyze(
         f"wrote {escape(str(report.trials_csv))}, cases.csv, summary.md, summary.json"
         + (f" and {len(report.figures)} figure(s)" if report.figures else "")
     )
-    if not analysis.results:  # skipped files are reported above; only "nothing analysed" fails the command
+    if not analysis.results:
         err.print("[red]error:[/] no trial log could be analysed")
-        raise typer.Exit(EXIT_BAD_INPUT)
+        raise typer.Exit(EXIT_NOTHING)
+    if analysis.skipped:  # named above; the report holds the rest
+        raise typer.Exit(EXIT_SKIPPED)
 
 
 def inspect(
@@ -164,8 +169,14 @@ def inspect(
             err.print(f"[red]error:[/] {escape(str(e.path))}: {escape(e.reason)}")
             failed = True
             continue
-        state = "[yellow]truncated[/]: " + escape(log.truncation_reason) if log.truncated else "complete"
-        console.print(f"[bold]{escape(str(log.path))}[/]  {log.bytes_read:,} bytes, {state}")
+        if log.truncated:
+            state = "[yellow]truncated[/]: " + escape(log.truncation_reason)
+        elif log.summary_problem:
+            state = (f"data whole, [yellow]summary damaged[/]: {escape(log.summary_problem)} "
+                     f"(`valve recover {escape(str(path))}` writes a whole copy)")  # fmt: skip
+        else:
+            state = "complete"
+        console.print(f"[bold]{escape(str(log.path))}[/]  {log.bytes_read:,} bytes, {state}", soft_wrap=True)
         console.print(f"duration {log.duration_s:.3f} s (log times), {log.n_messages:,} messages")
         t = Table(title_justify="left")
         for h in ("topic", "schema", "messages", "rate (Hz)"):

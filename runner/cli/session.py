@@ -2,7 +2,10 @@
 
 valve status DIR [--json]          the grid, each trial's state, attempts, reason and log
 valve resume DIR [--yes] ...       re-run the trials that did not finish (same protocol, same rig kind)
-valve recover FILE [--out PATH]    salvage a killed writer's *.mcap.part into a readable MCAP
+valve recover FILE [--out PATH]    salvage a killed writer's *.mcap.part (or a damaged log) into a readable MCAP
+
+A damaged session file is named with its line and nothing is changed (exit 2); `valve status` shows
+what the rest of a damaged journal says and exits 1.
 """
 
 from __future__ import annotations
@@ -27,13 +30,15 @@ from runner.cli.run import (
     fail,
     plan_prompt,
 )
-from runner.cli.ui import console
+from runner.cli.ui import console, err_console
 from runner.lab.interrupt import Interrupts
-from runner.lab.journal import FINISHED, PLANNED
+from runner.lab.journal import FINISHED, PLANNED, Damage
 from runner.lab.session import (
     Session,
     SessionError,
+    check_journal,
     holder,
+    log_missing,
     open_session,
     pending_trials,
     read_session,
@@ -76,6 +81,7 @@ def resume(
     with console_logging():
         try:
             session = read_session(directory)
+            _warn_damage(session, check_journal(session))
             protocol = session_protocol(session, protocol_path)
             given = {
                 "driver": "sim" if sim else ("hardware" if robot else None),
@@ -93,6 +99,9 @@ def resume(
             session = open_session(directory)  # locked from here: reconcile and move-aside are ours alone
         except SessionError as exc:
             fail(str(exc))
+        if session.lock is not None and session.lock.taken_from:
+            console.print(f"[yellow]note:[/] the session lock was held for pid {session.lock.taken_from}, which is not "
+                          "running (processes it left behind held it): taken over", soft_wrap=True)  # fmt: skip
         try:
             code = _resume_locked(session, protocol, spec, yes=yes, jobs=jobs or _default_jobs(), view_opts=view_opts)
         finally:
@@ -104,10 +113,15 @@ def _resume_locked(session: Session, protocol, spec, *, yes: bool, jobs: int, vi
     for tid in reconcile(session):
         console.print(f"{tid}: its log finished before the process died; journaled as finished")
     trials = pending_trials(session, protocol)
+    states = session.states()
+    for t in trials:
+        st = states[t.trial_id]
+        if log_missing(session, st):
+            console.print(f"{t.trial_id}: journaled finished, but its log {st.path or t.trial_id + '.mcap'} is gone: "
+                          "it runs again", soft_wrap=True)  # fmt: skip
     if not trials:
         console.print(f"nothing to resume: every trial of {session.directory} finished")
         return 0
-    states = session.states()
     console.print(f"resuming {session.directory}: {len(trials)} of {len(session.trial_ids)} trial(s) left ("
                   + ", ".join(f"{t.trial_id} {states[t.trial_id].state}" for t in trials) + ")")  # fmt: skip
     plan = checked_plan(protocol, trials, spec)
@@ -129,12 +143,11 @@ def _status_rows(session: Session) -> list[dict]:
     for i, (tid, st) in enumerate(session.states().items(), 1):
         d = session.directory
         part = (d / f"{tid}.mcap.part").exists()
-        log_missing = st.state == FINISHED and not (d / (st.path or f"{tid}.mcap")).exists()
         rows.append({
             "index": i, "trial_id": tid, "valve": planned.get(tid, {}).get("valve", ""),
             "case": planned.get(tid, {}).get("case", ""), "state": st.state, "attempts": st.attempts,
             "reason": st.reason, "log": st.path, "part": f"{tid}.mcap.part" if part else "",
-            "log_missing": log_missing,
+            "log_missing": log_missing(session, st),
         })  # fmt: skip
     return rows
 
@@ -143,11 +156,13 @@ def status(
     directory: Path = _DIR,
     as_json: bool = typer.Option(False, "--json", help="Print the session and its trials as one JSON object."),
 ) -> None:
-    """Show the session's grid with each trial's state."""
+    """Show the session's grid with each trial's state (exit 1 when a damaged journal line was skipped)."""
     try:
         session = read_session(directory)
     except SessionError as exc:
         fail(str(exc))
+    _warn_damage(session, session.damage, stream=err_console if as_json else console)
+    code = 1 if any(not d.torn for d in session.damage) else 0
     rows = _status_rows(session)
     pid = holder(session.directory)
     m = session.meta
@@ -165,8 +180,10 @@ def status(
             "git_revision",
             "hostname",
         )
-        typer.echo(json.dumps({**{k: m.get(k) for k in keys}, "running_pid": pid, "counts": counts, "trials": rows}))
-        return
+        problems = [{"line": d.line, "reason": d.reason, "torn": d.torn} for d in session.damage]
+        typer.echo(json.dumps({**{k: m.get(k) for k in keys}, "running_pid": pid, "counts": counts, "trials": rows,
+                               "journal_problems": problems}))  # fmt: skip
+        raise typer.Exit(code)
     rig = f"{m.get('driver')}/{m.get('sensor', 'sim')}"
     sha = m.get("protocol_sha256", "")[:12]
     console.print(
@@ -191,6 +208,13 @@ def status(
     left = len(rows) - counts.get(FINISHED, 0)
     if left and not pid:
         console.print(f"{left} trial(s) left: `valve resume {session.directory}`")
+    raise typer.Exit(code)
+
+
+def _warn_damage(session: Session, damage: list[Damage], stream=console) -> None:
+    for d in damage:
+        stream.print(f"[yellow]warning:[/] {escape(d.describe(session.journal.path))}; skipped",
+                     soft_wrap=True, highlight=False)  # fmt: skip
 
 
 def recover_cmd(
@@ -202,15 +226,16 @@ def recover_cmd(
         rec = recover(file, out)
     except RecoverError as exc:
         fail(str(exc))
-    except OSError as exc:
-        fail(f"{file}: {exc}")
+    except OSError as exc:  # reading FILE (writing is RecoverError)
+        fail(f"{file}: {exc.strerror or exc}")
     if rec.complete:
         console.print(f"nothing to recover: {file} is a complete MCAP (it has its footer); nothing written")
         return
     topics = ", ".join(f"{n} {t}" for t, n in sorted(rec.messages.items()))
     console.print(f"[green]recovered[/] {rec.total} message(s) of trial {rec.trial_id} → {rec.output}")
     console.print(f"  {topics or 'no messages'}; metadata: {', '.join(rec.metadata)}")
-    console.print(f"  reading stopped at: {escape(rec.stopped_at)}")
+    console.print(f"  {'reading stopped at' if rec.data_lost else 'what was wrong'}: {escape(rec.stopped_at)}",
+                  soft_wrap=True)  # fmt: skip
 
 
 def register(app: typer.Typer) -> None:

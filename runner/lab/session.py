@@ -6,15 +6,22 @@ Layout of DIR (docs/runner.md has the formats):
   protocol.json    the resolved protocol (every default filled in), exactly what the hash covers
   journal.jsonl    append-only, fsynced: trial states (planned/started/finished/aborted/failed, with a
                    reason), operator prompts and answers, files moved aside, the session starting/stopping
-  session.lock     flock'ed by the process running the session (`valve status` shows it; a killed
-                   process releases it)
+  session.lock     flock'ed by the process running the session, which writes its pid in it (`valve
+                   status` shows it; a killed process releases it). A lock still held for a pid that is
+                   not running (its leftover processes hold it) is taken over: the file is replaced
   <trial_id>.mcap  one log per trial, written as .mcap.part and renamed when the trial ends; a stale log
                    of an earlier attempt is renamed <trial_id>.attemptN.mcap[.part] before a re-run, never
                    deleted
 
 `SessionRunner` runs trials one at a time in this process (any rig, prompts on the terminal, signals
 handled by runner.lab.interrupt), or, for an unattended dry run on the simulated clock, `jobs` at a time in
-worker processes that ignore SIGINT/SIGTERM and poll a shared stop event.
+worker processes (at most one per trial and per core) that ignore SIGINT/SIGTERM, poll a shared stop event,
+die with the parent (runner.lab.interrupt.die_with_parent) and close their copy of the session lock.
+
+A session that cannot be read as valve wrote it (session.json not an object or with a mistyped key, a
+journal line that is not a usable JSON object) is named file by file, line by line (SessionError); `valve
+resume` refuses a damaged journal, except for the torn last line a crash leaves, and a session directory
+it cannot write to, before it changes anything.
 """
 
 from __future__ import annotations
@@ -27,8 +34,9 @@ import multiprocessing as mp
 import os
 import socket
 import subprocess
-from collections import deque
-from collections.abc import Callable, Iterable
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,7 +50,7 @@ from protocols import record
 from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
 from runner import __version__
 from runner.lab.devices import Rig, RigNotReady, RigSpec, SimRig, TrialDevices, build_sim
-from runner.lab.interrupt import NoInterrupts, ignore_in_worker
+from runner.lab.interrupt import NoInterrupts, die_with_parent, ignore_in_worker, pid_alive
 from runner.lab.journal import (
     FAILED,
     FINISHED,
@@ -51,6 +59,7 @@ from runner.lab.journal import (
     SESSION_STARTED,
     SESSION_STOPPED,
     STARTED,
+    Damage,
     Journal,
     TrialState,
     trial_states,
@@ -132,39 +141,108 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+_LOCK_WAIT_S = 5.0  # how long to wait for another valve process that is taking the lock right now
+
+
+def _lock_pid(fd: int) -> int | None:
+    text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
+    return int(text) if text.isdigit() else None
+
+
+@contextlib.contextmanager
+def _taking_locks(directory: Path) -> Iterator[None]:
+    """One valve process at a time decides who holds DIR/session.lock (a flock on DIR itself, held for
+    that decision only): two resumes cannot both take over a lock left to a dead run's leftovers."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        deadline = time.monotonic() + _LOCK_WAIT_S
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise SessionError(f"{directory}: another valve process is taking its lock; try again") from None
+                time.sleep(0.01)
+        yield
+    finally:
+        os.close(fd)
+
+
 class SessionLock:
-    """An exclusive flock on DIR/session.lock while a process runs the session (released when it dies)."""
+    """An exclusive flock on DIR/session.lock while a process runs the session (released when it dies).
+
+    The lock belongs to a live process: one held for a pid that is not running any more (its leftover
+    processes, e.g. pool workers of an older release that outlived a SIGKILL, still hold the flock) is
+    taken over by replacing the file; `taken_from` is then that pid."""
 
     def __init__(self, directory: Path) -> None:
         self.path = Path(directory) / LOCK_FILE
         self._fd: int | None = None
+        self.taken_from: int | None = None
+
+    @property
+    def fileno(self) -> int | None:
+        return self._fd
 
     def acquire(self) -> SessionLock:
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            pid = holder(self.path.parent)
-            raise SessionError(
-                f"{self.path.parent} is in use by another valve process"
-                + (f" (pid {pid})" if pid else "")
-                + ": wait for it to end, or stop it first"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+            with _taking_locks(self.path.parent):
+                fd = self._lock(os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644))
+                try:
+                    os.ftruncate(fd, 0)
+                    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+                except BaseException:
+                    os.close(fd)
+                    raise
+        except OSError as exc:
+            raise SessionError(f"{self.path}: cannot take the session's lock: {exc.strerror or exc}") from None
         self._fd = fd
         return self
 
+    def _lock(self, fd: int) -> int:
+        """`fd` locked, or a new lock file's locked fd in its place; `fd` is closed unless returned."""
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return fd
+        except BlockingIOError:
+            try:
+                pid = _lock_pid(fd)
+            finally:
+                os.close(fd)
+        except BaseException:
+            os.close(fd)
+            raise
+        if pid is None or pid_alive(pid):
+            raise SessionError(
+                f"{self.path.parent} is in use by another valve process"
+                + (f" (pid {pid})" if pid else " (pid unknown)")
+                + ": wait for it to end, or stop it first"
+            )
+        # Held, but for a pid that is gone: only its leftovers hold the old file. A new file takes its place.
+        tmp = self.path.with_name(f"{LOCK_FILE}.{os.getpid()}")
+        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a file nobody else has opened
+            os.replace(tmp, self.path)
+            _fsync_dir(self.path.parent)
+        except BaseException:
+            os.close(fd)
+            tmp.unlink(missing_ok=True)
+            raise
+        self.taken_from = pid
+        return fd
+
     def release(self) -> None:
-        # Close, not LOCK_UN: pool workers forked from this process share the lock until they are gone.
+        # Close, not LOCK_UN: the close drops this process's reference (pool workers closed theirs).
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
 
 
 def holder(directory: Path) -> int | None:
-    """The pid running the session in `directory`, or None when nobody holds its lock."""
+    """The live pid running the session in `directory` (-1: held, pid unreadable), or None when nobody
+    holds its lock or only the leftovers of a process that is gone do."""
     path = Path(directory) / LOCK_FILE
     if not path.exists():
         return None
@@ -172,8 +250,10 @@ def holder(directory: Path) -> int | None:
     try:
         fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
     except BlockingIOError:
-        text = path.read_text(encoding="utf-8").strip()
-        return int(text) if text.isdigit() else -1
+        pid = _lock_pid(fd)
+        if pid is None:
+            return -1
+        return pid if pid_alive(pid) else None
     else:
         fcntl.flock(fd, fcntl.LOCK_UN)
         return None
@@ -190,6 +270,7 @@ class Session:
     meta: dict[str, Any]
     journal: Journal
     lock: SessionLock | None = None
+    damage: list[Damage] = field(default_factory=list)  # journal lines skipped when it was read
 
     @property
     def name(self) -> str:
@@ -257,16 +338,56 @@ def create_session(out_dir: Path, protocol: Protocol, trials: list[Trial], spec:
     return Session(out_dir, meta, journal, lock)
 
 
+# session.json's keys: (type, what the message says it must be). protocol_path and protocol_sha256 are required.
+_META_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "format": (int, "an integer"),
+    "protocol": (str, "a string"),
+    "protocol_path": (str, "a string"),
+    "protocol_sha256": (str, "a string"),
+    "overrides": (list, "a list of strings"),
+    "driver": (str, "a string"),
+    "sensor": (str, "a string"),
+    "rig": (dict, "an object"),
+    "limit": (int, "an integer"),
+    "trials": (list, "a list of strings"),
+    "log_schema_version": (str, "a string"),
+    "created_utc": (str, "a string"),
+}
+
+
+def _check_meta(path: Path, meta: object) -> dict[str, Any]:
+    if not isinstance(meta, dict):
+        raise SessionError(f"{path}: not a JSON object (it holds {json.dumps(meta)[:40]}): the session file is "
+                           "damaged; valve writes it once, when the session is made")  # fmt: skip
+    for key in ("protocol_path", "protocol_sha256"):
+        if key not in meta:
+            raise SessionError(f"{path}: {key} is missing: not a session file valve wrote")
+    for key, (kind, what) in _META_KEYS.items():
+        value = meta.get(key)
+        bad = key in meta and (isinstance(value, bool) or not isinstance(value, kind))
+        if not bad and what == "a list of strings":
+            bad = not all(isinstance(v, str) for v in value or [])
+        if bad:
+            raise SessionError(f"{path}: {key} must be {what}, got {json.dumps(value)[:60]}")
+    return meta
+
+
 def read_session(directory: Path) -> Session:
-    """session.json and the journal, checked, without locking (for `valve status`)."""
+    """session.json and the journal, checked, without locking (for `valve status`). The journal's damaged
+    lines are skipped and listed in `Session.damage`."""
     directory = Path(directory)
     path = directory / SESSION_FILE
     if not path.is_file():
         raise SessionError(f"{directory} is not a session directory (no {SESSION_FILE}); `valve run` makes one")
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
+        meta = _check_meta(path, json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, ValueError) as exc:  # ValueError: invalid JSON, or bytes that are not UTF-8
         raise SessionError(f"{path}: unreadable: {exc}") from None
+    journal = Journal(directory / JOURNAL_FILE)
+    try:
+        entries, damage = journal.read()
+    except OSError as exc:
+        raise SessionError(f"{journal.path}: unreadable: {exc.strerror or exc}") from None
     fmt = meta.get("format", SESSION_FORMAT)  # sessions from before the format key are format 1
     if fmt != SESSION_FORMAT:
         raise SessionError(f"{path}: session format {fmt!r} is not one this release reads ({SESSION_FORMAT}); "
@@ -278,14 +399,41 @@ def read_session(directory: Path) -> Session:
                            f"({record.LOG_SCHEMA_VERSION}): resuming would mix formats in one session")  # fmt: skip
     if "trials" not in meta:  # an older session: the plan is in the journal
         meta["trials"] = list(dict.fromkeys(
-            e["trial_id"] for e in Journal(directory / JOURNAL_FILE).entries() if e.get("state") == PLANNED
+            e["trial_id"] for e in entries if e.get("state") == PLANNED and e.get("trial_id")
         ))  # fmt: skip
-    return Session(directory, meta, Journal(directory / JOURNAL_FILE))
+    return Session(directory, meta, journal, damage=damage)
+
+
+def check_journal(session: Session) -> list[Damage]:
+    """Refuse to run on a journal with a damaged line (something other than valve wrote it: resuming on a
+    guess could run a trial twice, or not at all); a torn last line, what a crash leaves, is returned to be
+    warned about."""
+    bad = [d for d in session.damage if not d.torn]
+    if bad:
+        lines = "; ".join(d.describe(session.journal.path) for d in bad[:3]) + ("; …" if len(bad) > 3 else "")
+        raise SessionError(
+            f"{lines}. The journal is the session's record and valve did not write that: look at the line, "
+            f"repair or remove it (keep a copy), then resume; `valve status {session.directory}` shows the rest"
+        )
+    return list(session.damage)
+
+
+def check_writable(directory: Path) -> None:
+    """Resuming writes the journal, the lock and the logs in DIR: say so before anything, if it cannot."""
+    directory = Path(directory)
+    if os.statvfs(directory).f_flag & os.ST_RDONLY:
+        raise SessionError(f"{directory} is on a read-only file system: resuming writes its journal and logs there")
+    for path in (directory, directory / JOURNAL_FILE, directory / LOCK_FILE):
+        if path.exists() and not os.access(path, os.W_OK):
+            raise SessionError(f"{path} is not writable (permission denied): resuming writes the journal, the "
+                               "lock and the logs there")  # fmt: skip
 
 
 def open_session(directory: Path) -> Session:
-    """`read_session`, locked for running."""
+    """`read_session`, checked for running (`check_journal`, `check_writable`) and locked."""
     session = read_session(directory)
+    check_journal(session)
+    check_writable(session.directory)
     session.lock = SessionLock(session.directory).acquire()
     return session
 
@@ -346,14 +494,19 @@ def reconcile(session: Session) -> list[str]:
     return found
 
 
+def log_missing(session: Session, st: TrialState) -> bool:
+    """A trial journaled finished whose log is not at its name any more (deleted or moved)."""
+    return st.state == FINISHED and not (session.directory / (st.path or f"{st.trial_id}.mcap")).exists()
+
+
 def pending_trials(session: Session, protocol: Protocol) -> list[Trial]:
-    """The planned trials that did not finish, in plan order."""
+    """The planned trials that did not finish, or finished without their log now, in plan order."""
     by_id = {t.trial_id: t for t in protocol.trials()}
     states = session.states()
     missing = [tid for tid in session.trial_ids if tid not in by_id]
     if missing:
         raise SessionError(f"{session.directory}: planned trials {missing} are not in the protocol")
-    return [by_id[tid] for tid in session.trial_ids if not states[tid].done]
+    return [by_id[tid] for tid in session.trial_ids if not states[tid].done or log_missing(session, states[tid])]
 
 
 def move_aside(directory: Path, trial_id: str) -> list[tuple[str, str]]:
@@ -440,9 +593,13 @@ def run_sim_trial(
 _WORKER_STOP: Any = None  # the pool's shared stop event, in a worker process
 
 
-def _worker_init(stop_event: Any) -> None:
+def _worker_init(stop_event: Any, parent_pid: int, close_fds: tuple[int, ...]) -> None:
     global _WORKER_STOP
+    die_with_parent(parent_pid)
     ignore_in_worker()
+    for fd in close_fds:  # the session lock, inherited by fork: it must be the parent's alone
+        with contextlib.suppress(OSError):
+            os.close(fd)
     _WORKER_STOP = stop_event
 
 
@@ -487,13 +644,15 @@ class _Inline:
 
 
 class _Pool:
-    """`jobs` worker processes for the unattended dry run; they ignore signals and poll `stop_event`."""
+    """`jobs` worker processes for the unattended dry run; they ignore signals, poll `stop_event`, die with
+    this process and close `close_fds` (this process's, inherited when they are forked)."""
 
-    def __init__(self, jobs: int) -> None:
+    def __init__(self, jobs: int, close_fds: Iterable[int] = ()) -> None:
         ctx = mp.get_context()
         self.stop_event = ctx.Event()
+        inherited = tuple(close_fds) if ctx.get_start_method() == "fork" else ()
         self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
-                                        initargs=(self.stop_event,))  # fmt: skip
+                                        initargs=(self.stop_event, os.getpid(), inherited))  # fmt: skip
 
     def submit(self, job: TrialJob) -> Future:
         return self.pool.submit(_pool_trial, job)
@@ -577,13 +736,13 @@ class SessionRunner:
     def run(self, trials: list[Trial], *, command: str = "run") -> SessionOutcome:
         """Run `trials` in order; returns when they ran, the operator or the rig stopped the session, or a
         first signal asked to stop. A second signal raises (KeyboardInterrupt) once the journal says so."""
-        self.session.journal.append("", SESSION_STARTED, command=command, pid=os.getpid(),
-                                    trials=[t.trial_id for t in trials], rig=self.session.spec.to_json(),
-                                    **provenance())  # fmt: skip
-        out = SessionOutcome()
         executor: Any = self._executor(trials)
+        out = SessionOutcome()
         st = _LoopState(deque(trials))
         try:
+            self.session.journal.append("", SESSION_STARTED, command=command, pid=os.getpid(), jobs=self.jobs,
+                                        trials=[t.trial_id for t in trials], rig=self.session.spec.to_json(),
+                                        **provenance())  # fmt: skip
             while st.queue or st.running:
                 if self.stop.requested and not out.stopped:
                     out.stopped, out.interrupted = self.stop.reason(), True
@@ -605,7 +764,8 @@ class SessionRunner:
             out.stopped, out.interrupted = self.stop.reason(), True
         order = {t.trial_id: i for i, t in enumerate(trials)}
         out.results.sort(key=lambda r: order[r.trial_id])
-        self.session.journal.append("", SESSION_STOPPED, out.stopped or "every trial ran", interrupted=out.interrupted)
+        self.session.journal.append("", SESSION_STOPPED, out.stopped or _all_ran(out.results),
+                                    interrupted=out.interrupted)  # fmt: skip
         return out
 
     def _submit_ready(self, st: _LoopState, executor: Any) -> str:
@@ -666,7 +826,12 @@ class SessionRunner:
         if not parallel:
             self.jobs = 1
             return _Inline(self._run_inline)
-        return _Pool(self.jobs)
+        asked, cores = self.jobs, usable_cores()
+        self.jobs = min(asked, len(trials), cores)  # a worker more than the trials or the cores only waits
+        if asked > cores:
+            self.observer.note(f"{asked} jobs asked: {self.jobs} worker processes (this host gives it {cores} cores)")
+        lock = self.session.lock.fileno if self.session.lock is not None else None
+        return _Pool(self.jobs, close_fds=() if lock is None else (lock,))
 
     # -- prompts ------------------------------------------------------------------------------
     def _ask_valve(self, t: Trial) -> tuple[str, Answer]:
@@ -733,6 +898,23 @@ class SessionRunner:
         )  # fmt: skip
         self.observer.finished(r)
         return r
+
+
+def usable_cores() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
+def _all_ran(results: list[TrialResult]) -> str:
+    """session_stopped's reason when no trial was left to run: how many finished, and how the rest ended."""
+    done = sum(r.status == FINISHED for r in results)
+    if done == len(results):
+        return "every trial finished"
+    rest = Counter(r.status for r in results if r.status != FINISHED)
+    return f"no trial left to run: {done} of {len(results)} finished (" + ", ".join(
+        f"{n} {status}" for status, n in sorted(rest.items())) + ")"  # fmt: skip
 
 
 def result_row(r: TrialResult) -> dict:
