@@ -366,3 +366,171 @@ def inverse_kinematics(
         f"IK did not converge: position error {np.linalg.norm(err[:3]) * 1000:.1f} mm, "
         f"orientation error {math.degrees(np.linalg.norm(err[3:])):.2f}° (target out of reach?)"
     )
+
+
+# -- batched twins: N configurations as arrays, the batch on the last axis ------------------------
+# The same operations as the scalar functions above, in the same order, on (…, N) arrays (each
+# component of a vector a contiguous row of N values): the sweep engine advances N conditions in
+# lockstep with them. tests/test_kinematics.py holds each against its scalar original.
+
+
+def chain_batch(q: np.ndarray, tool_offset_m) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`_chain_scalar` for q of shape (7, N): joint axes (7, 3, N), joint origins (7, 3, N), the tool's
+    rotation columns (3, 3, N) (index 0: x, 1: y, 2: z) and its position (3, N). tool_offset_m: float or (N,)."""
+    n = q.shape[1]
+    x = np.zeros((3, n))
+    y = np.zeros((3, n))
+    z = np.zeros((3, n))
+    x[0], y[1], z[2] = 1.0, -1.0, -1.0  # base → 0: Rx(π)
+    p = np.zeros((3, n))
+    axes = np.empty((7, 3, n))
+    origins = np.empty((7, 3, n))
+    for i, (th0, d) in enumerate(_DH_HALF_PI_ROWS):  # α = π/2
+        axes[i] = z
+        origins[i] = p
+        th = q[i] + th0
+        c, s = np.cos(th), np.sin(th)
+        p = p + d * z
+        x, y, z = c * x + s * y, z, s * x - c * y  # x' = c·x + s·y, y' = z, z' = s·x − c·y
+    axes[6] = z
+    origins[6] = p
+    th = q[6] + _THETA0_L[6]
+    c, s = np.cos(th), np.sin(th)
+    p = p + _D_L[6] * z
+    x, y, z = c * x + s * y, s * x - c * y, -z  # α = π
+    return axes, origins, np.stack([x, y, z]), p + tool_offset_m * z
+
+
+def jacobian_batch(axes: np.ndarray, origins: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """`_jacobian_columns` batched: the Jacobian (6, 7, N), rows [v; ω], from `chain_batch`'s outputs."""
+    r = p[None] - origins  # (7, 3, N)
+    a0, a1, a2 = axes[:, 0], axes[:, 1], axes[:, 2]
+    r0, r1, r2 = r[:, 0], r[:, 1], r[:, 2]
+    return np.stack([a1 * r2 - a2 * r1, a2 * r0 - a0 * r2, a0 * r1 - a1 * r0, a0, a1, a2])
+
+
+def _solve_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with a·x = b for a (m, m, N), b (m, N): Gaussian elimination with partial pivoting, as LAPACK's
+    gesv (the same pivots; the operations in another order, so x agrees to rounding, not bit for bit)."""
+    m, _, n = a.shape
+    aug = np.concatenate([a, b[:, None]], axis=1)  # (m, m+1, N), a copy
+    cols = np.arange(n)
+    for k in range(m):
+        piv = k + np.argmax(np.abs(aug[k:, k]), axis=0)  # (N,)
+        swap = piv != k
+        if swap.any():
+            rows = aug[k].copy()
+            aug[k] = aug[piv, :, cols].T
+            aug[piv, :, cols] = rows.T
+        factor = aug[k + 1 :, k] / aug[k, k]  # (m-k-1, N)
+        aug[k + 1 :, k:] -= factor[:, None] * aug[k, k:][None]
+    x = np.empty((m, n))
+    for k in range(m - 1, -1, -1):
+        acc = aug[k, m] - (aug[k, k + 1 : m] * x[k + 1 :]).sum(axis=0) if k < m - 1 else aug[k, m]
+        x[k] = acc / aug[k, k]
+    return x
+
+
+def _well_conditioned_batch(a: np.ndarray) -> np.ndarray:
+    """`dls_solve`'s test, batched: aᵀa − σ₀²I positive definite (σ_min(a) > σ₀), by Cholesky's pivots."""
+    m = np.einsum("ijn,ikn->jkn", a, a)
+    m[np.arange(6), np.arange(6)] -= _DLS_SIGMA_MIN**2
+    ok = np.ones(a.shape[2], dtype=bool)
+    for k in range(6):
+        d = m[k, k]
+        ok &= d > 0.0
+        d = np.where(ok, d, 1.0)
+        col = m[k + 1 :, k] / d
+        m[k + 1 :, k + 1 :] -= col[:, None] * m[k, k + 1 :][None]
+    return ok
+
+
+def dls_solve_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`dls_solve` for a (6, 6, N) and b (6, N): the plain solve where σ_min > σ₀, the damped SVD elsewhere."""
+    x = _solve_batch(a, b)
+    bad = ~_well_conditioned_batch(a)
+    for i in np.flatnonzero(bad):  # near a singularity (rare): the scalar route, matrix by matrix
+        x[:, i] = _dls_svd(np.asfortranarray(a[:, :, i]), b[:, i])
+    return x
+
+
+def joint_velocities_batch(jac: np.ndarray, omega_in_base: np.ndarray, spin_rate) -> np.ndarray:
+    """Eq. 20 (`joint_velocities_scalar`) batched: jac (6, 7, N), ω^R (3, N), spin (N,) or float → q̇ (7, N)."""
+    n = jac.shape[2]
+    qd7 = -np.broadcast_to(np.asarray(spin_rate, dtype=float), (n,))
+    rhs = np.empty((6, n))
+    rhs[:3] = -jac[:3, 6] * qd7
+    rhs[3:] = omega_in_base
+    qd = np.empty((N_JOINTS, n))
+    qd[:6] = dls_solve_batch(jac[:, :6], rhs)  # eq. 20, guarded
+    qd[6] = qd7
+    return qd
+
+
+def joint_limit_violations_batch(q: np.ndarray, *, margin_rad: float | np.ndarray = 0.0) -> np.ndarray:
+    """`check_joint_limits` batched: for q (7, N), the first joint (0-based) outside its limits less the
+    margin, −1 where all are inside."""
+    first = np.full(q.shape[1], -1)
+    for j, hi in reversed(_LIMITED_JOINTS):
+        first = np.where(np.abs(q[j]) > hi - margin_rad, j, first)
+    return first
+
+
+def rotation_error_batch(r_target: np.ndarray, r_actual: np.ndarray) -> np.ndarray:
+    """`rotation_error` for rotations given as (3, 3, N) arrays of [row, column]: (3, N) axis-angle vectors."""
+    r = np.einsum("ikn,jkn->ijn", r_target, r_actual)  # r_target @ r_actualᵀ
+    cos = np.clip((r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    w = np.stack([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    out = np.empty_like(w)
+    small = angle < 1e-9
+    near_pi = np.pi - angle < 1e-6
+    mid = ~(small | near_pi)
+    out[:, small] = 0.5 * w[:, small]
+    out[:, mid] = angle[mid] * w[:, mid] / (2.0 * np.sin(angle[mid]))
+    for i in np.flatnonzero(near_pi & ~small):  # near π (rare): the scalar route
+        out[:, i] = rotation_error(r_target[:, :, i], r_actual[:, :, i])
+    return out
+
+
+def inverse_kinematics_batch(
+    t_target_in_base: np.ndarray,
+    q_seed: np.ndarray,
+    tool_offset_m,
+    *,
+    tol_m: float = 1e-6,
+    tol_rad: float = 1e-6,
+    max_iter: int = 200,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`inverse_kinematics` for N targets (4, 4, N) from seeds (7, N): (q (7, N), ok (N,)). The damped Newton
+    steps of the scalar solver, each configuration stopping when it converges; ok is False where it did
+    not (the scalar solver raises there) or where the solution is outside the joint limits."""
+    q = np.array(q_seed, dtype=float)
+    n = q.shape[1]
+    tool = np.broadcast_to(np.asarray(tool_offset_m, dtype=float), (n,))
+    active = np.ones(n, dtype=bool)
+    done = np.zeros(n, dtype=bool)
+    for _ in range(max_iter):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        axes, origins, cols, p = chain_batch(q[:, idx], tool[idx])
+        rot = cols.transpose(1, 0, 2)  # [row, column, N]
+        err = np.concatenate([t_target_in_base[:3, 3][:, idx] - p,
+                              rotation_error_batch(t_target_in_base[:3, :3][:, :, idx], rot)])  # fmt: skip
+        conv = (np.sqrt((err[:3] ** 2).sum(axis=0)) < tol_m) & (np.sqrt((err[3:] ** 2).sum(axis=0)) < tol_rad)
+        done[idx[conv]] = True
+        active[idx[conv]] = False
+        step_idx = ~conv
+        if not step_idx.any():
+            break
+        jac = jacobian_batch(axes[:, :, step_idx], origins[:, :, step_idx], p[:, step_idx]).transpose(2, 0, 1)
+        e = err[:, step_idx].T  # (M, 6)
+        jjt = jac @ jac.transpose(0, 2, 1) + 1e-6 * np.eye(6)
+        step = (jac.transpose(0, 2, 1) @ np.linalg.solve(jjt, e[..., None]))[..., 0]  # (M, 7)
+        scale = np.minimum(1.0, 0.3 / np.maximum(1e-12, np.abs(step).max(axis=1)))  # at most 0.3 rad a step
+        q[:, idx[step_idx]] += (scale[:, None] * step).T
+    out = q.copy()
+    out[_LIMITED] = np.pi - np.mod(np.pi - out[_LIMITED], 2.0 * np.pi)  # wrap_limited_joints
+    ok = done & (joint_limit_violations_batch(out) < 0)
+    return out, ok

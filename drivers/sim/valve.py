@@ -173,3 +173,41 @@ def _spin_angle_scalars(x0: float, x1: float, x2: float, z0: float, z1: float, z
     xg0, xg1, xg2, yg0, yg1, yg2, _, _, _ = _frame_scalars(n1, n2)
     theta = math.atan2(x0 * yg0 + x1 * yg1 + x2 * yg2, x0 * xg0 + x1 * xg1 + x2 * xg2)
     return n1, n2, theta
+
+
+# -- batched twins: N conditions as arrays of shape (N,) (tests/test_valve_model.py holds them to the above) --
+
+
+def _frame_batch(n1: np.ndarray, n2: np.ndarray) -> tuple[np.ndarray, ...]:
+    """`_frame_scalars` on arrays: x_G, y_G, z_G of eqs. 1–2 as 9 arrays."""
+    s = np.sqrt(n1 * n1 + n2 * n2 + 1.0)  # σ
+    r1 = np.sqrt(n2 * n2 + 1.0)
+    r1s = r1 * s
+    zero = np.zeros_like(n1)
+    return ((1.0 + n2 * n2) / r1s, -n1 * n2 / r1s, -n1 / r1s, zero, 1.0 / r1, -n2 / r1, n1 / s, n2 / s, 1.0 / s)
+
+
+def gripper_torque_batch(theta, n1, n2, k, r_g, r_v, px, py, pz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_gripper_torque_scalars` (eq. 13, unchecked) on arrays: τ_G in {V} as three (N,) arrays."""
+    xg0, xg1, xg2, yg0, yg1, yg2, _, _, _ = _frame_batch(n1, n2)
+    c, s = np.cos(theta), np.sin(theta)
+    g0, g1, g2 = r_g * (c * xg0 + s * yg0), r_g * (c * xg1 + s * yg1), r_g * (c * xg2 + s * yg2)
+    a = np.arctan2(g1, g0)  # α*, eq. 10
+    v0, v1 = r_v * np.cos(a), r_v * np.sin(a)
+    t0 = t1 = t2 = 0.0
+    for sign in (1.0, -1.0):  # the + and − contact pairs, eqs. 5 and 7
+        cg0, cg1, cg2 = sign * g0 + px, sign * g1 + py, sign * g2 + pz  # eq. 4
+        f0, f1, f2 = k * (cg0 - sign * v0), k * (cg1 - sign * v1), k * cg2  # eqs. 11–12
+        t0 = t0 + (cg1 * f2 - cg2 * f1)  # eq. 13
+        t1 = t1 + (cg2 * f0 - cg0 * f2)
+        t2 = t2 + (cg0 * f1 - cg1 * f0)
+    return t0, t1, t2
+
+
+def spin_angle_batch(x0, x1, x2, z0, z1, z2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_spin_angle_scalars` on arrays: (n1, n2, θ) from R's x and z columns. The caller checks z2 > 0
+    (where it is not, the values are not meaningful)."""
+    n1, n2 = z0 / z2, z1 / z2
+    xg0, xg1, xg2, yg0, yg1, yg2, _, _, _ = _frame_batch(n1, n2)
+    theta = np.arctan2(x0 * yg0 + x1 * yg1 + x2 * yg2, x0 * xg0 + x1 * xg1 + x2 * xg2)
+    return n1, n2, theta

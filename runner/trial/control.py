@@ -467,3 +467,126 @@ def _positive(name: str, value: float) -> float:
     if not (math.isfinite(v) and v > 0.0):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     return v
+
+
+# -- batched twins: N conditions as (N,) arrays (tests/test_control.py holds each to its scalar original) --
+
+
+def omega_in_valve_batch(n1, n2, t0, t1, t2, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_omega_in_valve` on arrays: Ω^∨ in {V} (eqs. 14–18), the same operations in the same order."""
+    s = np.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    za, zb, zc = n1 / s, n2 / s, 1.0 / s
+    zda, zdb, zdc = -b * (t1 * zc - t2 * zb), -b * (t2 * za - t0 * zc), -b * (t0 * zb - t1 * za)  # eq. 14
+    norm = np.hypot(zc, zb)
+    yb, yc = zc / norm, -zb / norm
+    ytdb, ytdc = zdc, -zdb
+    proj = yb * ytdb + yc * ytdc
+    ydb, ydc = (ytdb - yb * proj) / norm, (ytdc - yc * proj) / norm  # eq. 15
+    xa, xb, xc = yb * zc - yc * zb, yc * za - 0.0 * zc, 0.0 * zb - yb * za
+    xda = (ydb * zc - ydc * zb) + (yb * zdc - yc * zdb)  # eq. 16
+    xdb = (ydc * za - 0.0 * zc) + (yc * zda - 0.0 * zdc)
+    xdc = (0.0 * zb - ydb * za) + (0.0 * zdb - yb * zda)
+    w0 = 0.0 + 0.5 * (xb * xdc - xc * xdb) + 0.5 * (yb * ydc - yc * ydb) + 0.5 * (zb * zdc - zc * zdb)  # eqs. 17–18
+    w1 = 0.0 + 0.5 * (xc * xda - xa * xdc) + 0.5 * (yc * 0.0 - 0.0 * ydc) + 0.5 * (zc * zda - za * zdc)
+    w2 = 0.0 + 0.5 * (xa * xdb - xb * xda) + 0.5 * (0.0 * ydb - yb * 0.0) + 0.5 * (za * zdb - zb * zda)
+    return w0, w1, w2
+
+
+def n_dot_batch(n1, n2, t0, t1, t2, b) -> tuple[np.ndarray, np.ndarray]:
+    """`_n_dot` on arrays."""
+    s = np.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    z0, z1, z2 = n1 / s, n2 / s, 1.0 / s
+    zd0 = -b * (t1 * z2 - t2 * z1)
+    zd1 = -b * (t2 * z0 - t0 * z2)
+    zd2 = -b * (t0 * z1 - t1 * z0)
+    return (zd0 * z2 - z0 * zd2) / (z2 * z2), (zd1 * z2 - z1 * zd2) / (z2 * z2)
+
+
+def rate_per_beta_batch(n1, n2, t0, t1, t2) -> np.ndarray:
+    """`_rate_per_beta` on arrays: ‖τ × z_G‖."""
+    s = np.sqrt(n1 * n1 + n2 * n2 + 1.0)
+    z0, z1, z2 = n1 / s, n2 / s, 1.0 / s
+    c0, c1, c2 = t1 * z2 - t2 * z1, t2 * z0 - t0 * z2, t0 * z1 - t1 * z0
+    return np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+
+
+class StepGeometryBatch:
+    """What one control step takes from the kinematics for N conditions (eq. 29): T_G^V's rows as a (3, 4, N)
+    array `gv`, n = (n1, n2) (eq. 1, hardware section), and the Jacobian (6, 7, N) for eq. 20. `facing` is
+    False where the tool axis does not face the valve (z_V component ≤ 1e-9: `haptic_step` raises there)."""
+
+    __slots__ = ("facing", "gv", "jac", "n1", "n2")
+
+    def __init__(self, q_rad: np.ndarray, t_valve_rows: np.ndarray, tool_offset_m) -> None:
+        axes, origins, cols, p = kin.chain_batch(q_rad, tool_offset_m)
+        self.jac = kin.jacobian_batch(axes, origins, p)
+        r = t_valve_rows  # (3, 4, N) or (3, 4, 1): T_V^R's top rows
+        gv = np.empty((3, 4, q_rad.shape[1]))
+        for j in range(3):  # R_Vᵀ R_G, column by column: g_ij = Σ_k r_ki c_jk (the scalar sums' order)
+            c = cols[j]
+            for i in range(3):
+                gv[i, j] = r[0, i] * c[0] + r[1, i] * c[1] + r[2, i] * c[2]
+        dx, dy, dz = p[0] - r[0, 3], p[1] - r[1, 3], p[2] - r[2, 3]
+        for i in range(3):
+            gv[i, 3] = r[0, i] * dx + r[1, i] * dy + r[2, i] * dz
+        self.gv = gv
+        g22 = gv[2, 2]
+        self.facing = g22 > 1e-9
+        safe = np.where(self.facing, g22, 1.0)
+        self.n1, self.n2 = gv[0, 2] / safe, gv[1, 2] / safe
+
+
+def haptic_step_from_geometry_batch(geo: StepGeometryBatch, t0, t1, t_valve_rows, *, beta, spin_rate):
+    """The rest of `haptic_step` for N conditions: (ω^R (3, N), q̇ (7, N), V, V̇) from the geometry, τ_xy (eq. 30
+    drops τ_z) and β, each (N,)."""
+    n1, n2 = geo.n1, geo.n2
+    zero = np.zeros_like(n1)
+    w0, w1, w2 = omega_in_valve_batch(n1, n2, t0, t1, zero, beta)  # eqs. 14–18
+    r = t_valve_rows
+    omega_r = np.stack([r[0, 0] * w0 + r[0, 1] * w1 + r[0, 2] * w2, r[1, 0] * w0 + r[1, 1] * w1 + r[1, 2] * w2,
+                        r[2, 0] * w0 + r[2, 1] * w1 + r[2, 2] * w2])  # eq. 19  # fmt: skip
+    qd = kin.joint_velocities_batch(geo.jac, omega_r, spin_rate)  # eq. 20
+    nd1, nd2 = n_dot_batch(n1, n2, t0, t1, zero, beta)
+    return omega_r, qd, 0.5 * (n1 * n1 + n2 * n2), n1 * nd1 + n2 * nd2
+
+
+def haptic_step_batch(q_rad: np.ndarray, t0, t1, t_valve_rows: np.ndarray, *, beta, spin_rate, tool_offset_m):
+    """`haptic_step` for N conditions: q (7, N), τ_x and τ_y (N,), T_V^R's top rows (3, 4, N) → (geometry, ω^R,
+    q̇, V, V̇)."""
+    geo = StepGeometryBatch(q_rad, t_valve_rows, tool_offset_m)
+    return (geo, *haptic_step_from_geometry_batch(geo, t0, t1, t_valve_rows, beta=beta, spin_rate=spin_rate))
+
+
+class AdmittanceBatch:
+    """`ConstantAdmittance` and `RateLimitedAdmittance` for N conditions at once: `rate_limited` (N,) bool picks
+    the policy per condition; the state (τ_ref, the rate reference) is per condition. Inputs are checked by
+    the caller (the sweep engine's safety checks refuse non-finite torques first)."""
+
+    def __init__(self, rate_limited, beta, beta_max, max_rate_rad_s) -> None:
+        self.rate_limited = np.asarray(rate_limited, dtype=bool)
+        self.beta0 = np.asarray(beta, dtype=float)
+        self.beta_max = np.asarray(beta_max, dtype=float)
+        self.max_rate_rad_s = np.asarray(max_rate_rad_s, dtype=float)
+        self.tau_ref_nm = np.zeros_like(self.beta0)
+        self.rate_ref_rad_s = np.zeros_like(self.beta0)
+
+    def beta(self, tau_xy_nm: np.ndarray, tau_xy_filtered_nm: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """β for this tick; `active` (N,) says which conditions take a step now (only their state moves)."""
+        rl = self.rate_limited & active
+        self.tau_ref_nm = np.where(rl, np.maximum(self.tau_ref_nm, tau_xy_filtered_nm), self.tau_ref_nm)
+        scale = np.maximum(tau_xy_filtered_nm, tau_xy_nm)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            grown = np.minimum(self.beta_max, self.beta0 * np.maximum(1.0, self.tau_ref_nm / scale))
+            beta = np.where(self.rate_limited, np.where(scale <= 0.0, self.beta_max, grown), self.beta0)
+            clamp = tau_xy_nm * beta > self.max_rate_rad_s  # _rate_clamp
+            return np.where(clamp, self.max_rate_rad_s / tau_xy_nm, beta)
+
+    def limit(self, beta: np.ndarray, rate_per_beta: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """β after the exact rate bounds (`limit` of the two policies)."""
+        rl = self.rate_limited & active
+        self.rate_ref_rad_s = np.where(rl, np.maximum(self.rate_ref_rad_s, self.beta0 * rate_per_beta),
+                                       self.rate_ref_rad_s)  # fmt: skip
+        with np.errstate(divide="ignore", invalid="ignore"):
+            held = np.where(rl & (beta * rate_per_beta > self.rate_ref_rad_s),
+                            np.maximum(self.beta0, self.rate_ref_rad_s / rate_per_beta), beta)  # fmt: skip
+            return np.where(rate_per_beta * held > self.max_rate_rad_s, self.max_rate_rad_s / rate_per_beta, held)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import cmath
 import math
 
+import numpy as np
+
 
 def butter_lowpass_sos(order: int, cutoff_hz: float, rate_hz: float) -> list[tuple[float, ...]]:
     """Second-order sections (b0, b1, b2, 1, a1, a2) of a digital Butterworth low-pass.
@@ -70,3 +72,46 @@ class LowPass:
                 z[0] = b1 * x - a1 * y + z[1]
                 x = y
         self._primed = True
+
+
+class LowPassBatch:
+    """`LowPass` for N conditions, each with its own rate (the batch on the last axis): the same sections,
+    the same direct form II transposed, the same steady-state start (tests/test_control.py holds it to LowPass)."""
+
+    def __init__(self, cutoff_hz: float, rate_hz, *, order: int = 2, channels: int = 2) -> None:
+        rates = np.atleast_1d(np.asarray(rate_hz, dtype=float))
+        designs = {r: butter_lowpass_sos(order, cutoff_hz, r) for r in set(rates.tolist())}
+        # (sections, 6, N): the coefficients of each condition's design
+        self._sos = np.stack([np.array(designs[r]) for r in rates.tolist()], axis=-1)
+        self._state = np.zeros((self._sos.shape[0], 2, channels, rates.size))
+        self.primed = np.zeros(rates.size, dtype=bool)
+
+    def __call__(self, values: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """values (channels, N) → filtered (channels, N); only the `active` conditions' state moves (the others'
+        outputs are not meaningful). A condition's first active call starts it at steady state."""
+        prime = active & ~self.primed
+        if prime.any():
+            self._prime(values, prime)
+        x = values
+        st = self._state
+        for k in range(self._sos.shape[0]):
+            b0, b1, b2, _a0, a1, a2 = self._sos[k]
+            z0, z1 = st[k, 0], st[k, 1]
+            y = b0 * x + z0  # direct form II transposed
+            st[k, 0] = np.where(active, b1 * x - a1 * y + z1, z0)
+            st[k, 1] = np.where(active, b2 * x - a2 * y, z1)
+            x = y
+        return x
+
+    def _prime(self, values: np.ndarray, mask: np.ndarray) -> None:
+        x = values
+        st = self._state
+        for k in range(self._sos.shape[0]):
+            b0, b1, b2, _a0, a1, a2 = self._sos[k]
+            gain = (b0 + b1 + b2) / (1.0 + a1 + a2)
+            y = gain * x
+            z1 = b2 * x - a2 * y
+            st[k, 1] = np.where(mask, z1, st[k, 1])
+            st[k, 0] = np.where(mask, b1 * x - a1 * y + z1, st[k, 0])
+            x = y
+        self.primed |= mask
