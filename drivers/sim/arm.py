@@ -224,3 +224,26 @@ class SimArm:
         self._advance()
         self._update_true_kinematics()
         return self._true_cols, self._true_p
+
+
+# -- batched twins: N simulated arms as (7, N) arrays (tests/test_sweep_twins.py holds them to SimArm) ------
+
+
+def advance_batch(q_target: np.ndarray, dt: np.ndarray, *, goal: np.ndarray, qd_cmd: np.ndarray,
+                  cap_rad_s: np.ndarray, position_mode: np.ndarray) -> np.ndarray:  # fmt: skip
+    """`SimArm._advance` for N arms by dt (N,) (0 where no time passed): toward the position goal at most at
+    the speed cap (7, N) where `position_mode`, by the commanded velocity elsewhere."""
+    lim = cap_rad_s * dt
+    e = goal - q_target
+    step = np.where(e > lim, lim, np.where(e < -lim, -lim, e))
+    moved = np.where(position_mode, q_target + step, q_target + qd_cmd * dt)
+    return np.where(dt > 0.0, moved, q_target)
+
+
+def deflection_batch(axes: np.ndarray, torque_in_base_nm: np.ndarray, stiffness_nm_per_rad: np.ndarray) -> np.ndarray:
+    """Jᵀw / K (`SimArm._update_true_kinematics`) for a pure torque w (3, N) on N arms with joint axes (7, 3, N):
+    only the axes matter for a torque. Rigid arms (K = 0) do not deflect."""
+    m0, m1, m2 = torque_in_base_nm
+    k = np.where(stiffness_nm_per_rad != 0.0, stiffness_nm_per_rad, 1.0)
+    d = (axes[:, 0] * m0 + axes[:, 1] * m1 + axes[:, 2] * m2) / k
+    return np.where(stiffness_nm_per_rad != 0.0, d, 0.0)

@@ -17,7 +17,13 @@ import numpy as np
 from drivers.base import STATUS_OK, SensorHealth, WrenchSample
 from drivers.clock import Clock
 from drivers.sim.arm import SimArm
-from drivers.sim.valve import _gripper_torque_scalars, _spin_angle_scalars, gripper_torque
+from drivers.sim.valve import (
+    _gripper_torque_scalars,
+    _spin_angle_scalars,
+    gripper_torque,
+    gripper_torque_batch,
+    spin_angle_batch,
+)
 from drivers.wrench import SensorMountFrame, valve_to_sensor
 
 # RDT status bit for saturation / A/D error (hardware.md §2), reused so the runner's checks agree.
@@ -308,3 +314,68 @@ class SimWrenchSensor:
 
     def close(self) -> None:
         self._buffer.clear()
+
+
+# -- batched twins: N valve worlds and sensors (tests/test_sweep_twins.py holds them to the classes above) --
+
+
+def tool_in_valve_batch(cols: np.ndarray, p: np.ndarray, t_valve_rows: np.ndarray) -> tuple[np.ndarray, ...]:
+    """T_G^V's x and z columns and the tool point, in {V}, for N tool poses (cols (3, 3, N), p (3, N)) and valve
+    poses (3, 4, N): `ValveWorld._wrench_scalars`'s R_Vᵀ R_G and R_Vᵀ (p − o_V), the same sums."""
+    r = t_valve_rows
+    x, z = cols[0], cols[2]
+    d = (p[0] - r[0, 3], p[1] - r[1, 3], p[2] - r[2, 3])
+    p_v = np.stack([r[0, i] * d[0] + r[1, i] * d[1] + r[2, i] * d[2] for i in range(3)])
+    gx = [r[0, i] * x[0] + r[1, i] * x[1] + r[2, i] * x[2] for i in range(3)]
+    gz = [r[0, i] * z[0] + r[1, i] * z[1] + r[2, i] * z[2] for i in range(3)]
+    return gx, gz, p_v
+
+
+def contact_batch(cols, p, t_valve_rows, grasp_in_valve, contact: dict[str, np.ndarray]):
+    """`ValveWorld._wrench_scalars` for N closed grippers: (force (3, N), τ (3, N) on the valve in {V}, the torque
+    −R_V τ the arm takes (3, N), in_contact (N,), true (n1, n2)). `grasp_in_valve` (3, N): where the fingers
+    centred the valve; `contact`: k_n_per_m, r_g_m, r_v_m, capture_radius_m as (N,) arrays."""
+    gx, gz, p_v = tool_in_valve_batch(cols, p, t_valve_rows)
+    p_g = p_v - grasp_in_valve
+    g = grasp_in_valve
+    on = (np.sqrt(g[0] ** 2 + g[1] ** 2 + g[2] ** 2) <= contact["capture_radius_m"]) & (gz[2] > 0.0)
+    z2 = np.where(on, gz[2], 1.0)
+    n1, n2, theta = spin_angle_batch(gx[0], gx[1], gx[2], gz[0], gz[1], z2)
+    k = contact["k_n_per_m"]
+    tau = np.stack(gripper_torque_batch(theta, n1, n2, k, contact["r_g_m"], contact["r_v_m"], *p_g))  # eq. 13
+    k2 = 2.0 * k
+    force = np.stack([k2 * p_g[0], k2 * p_g[1], k2 * p_g[2]])  # f⁺ + f⁻ (eqs. 11–12)
+    force = np.where(on, force, 0.0)
+    tau = np.where(on, tau, 0.0)
+    r = t_valve_rows
+    t0, t1, t2 = tau
+    on_arm = np.stack([r[i, 0] * -t0 + r[i, 1] * -t1 + r[i, 2] * -t2 for i in range(3)])
+    return force, tau, on_arm, on, (n1, n2)
+
+
+class SensorNoiseBatch:
+    """The seeded noise of N `SimWrenchSensor`s: condition i's rows are those its sensor draws with
+    `default_rng(seeds[i])` (one row of 6 per sample, σ-scaled), in the same order."""
+
+    def __init__(self, seeds, sigma: np.ndarray) -> None:
+        self._rngs = [np.random.default_rng(int(s)) for s in seeds]
+        self._sigma = np.asarray(sigma, dtype=float)  # (N, 6)
+
+    def rows(self, i: int, n: int) -> np.ndarray:
+        """Condition i's next n rows (n, 6)."""
+        return self._rngs[i].normal(0.0, 1.0, (n, 6)) * self._sigma[i]
+
+    def block(self, n: int, columns: np.ndarray) -> np.ndarray:
+        """The next n rows of the conditions `columns`, as (n, 6, len(columns))."""
+        out = np.empty((n, 6, len(columns)))
+        for j, i in enumerate(columns.tolist()):
+            out[:, :, j] = self.rows(i, n)
+        return out
+
+
+def sensor_sample_batch(clean: np.ndarray, bias: np.ndarray, noise: np.ndarray, limit: np.ndarray):
+    """`SimWrenchSensor._make` for N samples: clean (6, N) + bias (6, N) + noise (6, N), clamped at ±limit (6, N);
+    (values, saturated (N,))."""
+    v = clean + bias + noise
+    saturated = (np.abs(v) >= limit).any(axis=0)
+    return np.clip(v, -limit, limit), saturated
