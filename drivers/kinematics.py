@@ -454,15 +454,18 @@ def dls_solve_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
-def joint_velocities_batch(jac: np.ndarray, omega_in_base: np.ndarray, spin_rate) -> np.ndarray:
-    """Eq. 20 (`joint_velocities_scalar`) batched: jac (6, 7, N), ω^R (3, N), spin (N,) or float → q̇ (7, N)."""
+def joint_velocities_batch(jac: np.ndarray, omega_in_base: np.ndarray, spin_rate,
+                           solver: DlsSolverBatch | None = None) -> np.ndarray:  # fmt: skip
+    """Eq. 20 (`joint_velocities_scalar`) batched: jac (6, 7, N), ω^R (3, N), spin (N,) or float → q̇ (7, N).
+    `solver`: a `DlsSolverBatch` that follows these systems from tick to tick (else `dls_solve_batch`)."""
     n = jac.shape[2]
     qd7 = -np.broadcast_to(np.asarray(spin_rate, dtype=float), (n,))
     rhs = np.empty((6, n))
     rhs[:3] = -jac[:3, 6] * qd7
     rhs[3:] = omega_in_base
     qd = np.empty((N_JOINTS, n))
-    qd[:6] = dls_solve_batch(jac[:, :6], rhs)  # eq. 20, guarded
+    a = jac[:, :6]
+    qd[:6] = dls_solve_batch(a, rhs) if solver is None else solver.solve(a, rhs)  # eq. 20, guarded
     qd[6] = qd7
     return qd
 
@@ -534,3 +537,104 @@ def inverse_kinematics_batch(
     out[_LIMITED] = np.pi - np.mod(np.pi - out[_LIMITED], 2.0 * np.pi)  # wrap_limited_joints
     ok = done & (joint_limit_violations_batch(out) < 0)
     return out, ok
+
+
+class DlsSolverBatch:
+    """`dls_solve` for a sequence of slowly changing (6, 6, N) systems (eq. 20 tick after tick): the same answer
+    as `dls_solve_batch`, to rounding, at a fraction of its cost.
+
+    - Conditioning: `dls_solve` damps only where σ_min(a) ≤ σ₀. By Weyl's inequality σ_min(a) ≥ σ_min(a_ref) −
+      ‖a − a_ref‖_F, so while that bound stays above σ₀ (plus a margin for rounding) the plain solve is the
+      scalar route's choice; where it does not, σ_min is computed again (an SVD) and a_ref moves there (with the
+      conditions that have used half their margin, so that refreshes come in groups). Below σ₀, the damped SVD
+      route, matrix by matrix, as `dls_solve`.
+    - The solve: Gaussian elimination on the rows in the order partial pivoting chose at the last refresh (the
+      most common order for all that share it: one gather); a pivot that has become small against its row's
+      scale sends the condition to `_solve_batch`, which searches the pivots again.
+    """
+
+    MARGIN = 1e-6  # of σ_min above σ₀ that the bound must keep: far beyond any rounding of the scalar test
+
+    def __init__(self) -> None:
+        self._a_ref: np.ndarray | None = None
+        self._sigma_ref = np.zeros(0)
+        self._perm = np.zeros((6, 0), dtype=np.intp)
+        self._common = np.arange(6)
+        self._own = np.zeros(0, dtype=np.intp)  # the conditions whose order is not the common one
+
+    def _refresh(self, a: np.ndarray, idx: np.ndarray) -> None:
+        sub = a[:, :, idx]
+        assert self._a_ref is not None
+        self._a_ref[:, :, idx] = sub
+        self._sigma_ref[idx] = np.linalg.svd(sub.transpose(2, 0, 1), compute_uv=False)[:, -1]
+        self._perm[:, idx] = _pivot_order(sub)
+        self._own = np.flatnonzero((self._perm != self._common[:, None]).any(axis=0))
+
+    def solve(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        n = a.shape[2]
+        if self._a_ref is None or self._a_ref.shape[2] != n:
+            self._a_ref = a.copy()
+            self._sigma_ref = np.zeros(n)
+            self._perm = _pivot_order(a)
+            orders, counts = np.unique(self._perm.T, axis=0, return_counts=True)
+            self._common = orders[np.argmax(counts)]
+            self._refresh(a, np.arange(n))
+        diff = a - self._a_ref
+        drift = np.sqrt(np.einsum("ijn,ijn->n", diff, diff))
+        room = self._sigma_ref - (_DLS_SIGMA_MIN + self.MARGIN)
+        stale = drift >= room
+        if stale.any():
+            self._refresh(a, np.flatnonzero(stale | (drift >= 0.5 * room)))
+        x, weak = _solve_permuted(a[self._common], b[self._common])
+        own = self._own
+        if own.size:
+            xo, weak_o = _solve_permuted(np.take_along_axis(a[:, :, own], self._perm[:, None, own], axis=0),
+                                         np.take_along_axis(b[:, own], self._perm[:, own], axis=0))  # fmt: skip
+            x[:, own] = xo
+            weak[own] = weak_o
+        if weak.any():  # the pivot order no longer suits these: search the pivots again
+            idx = np.flatnonzero(weak)
+            self._refresh(a, idx)
+            x[:, idx] = _solve_batch(a[:, :, idx], b[:, idx])
+        for i in np.flatnonzero(self._sigma_ref <= _DLS_SIGMA_MIN + self.MARGIN):  # near σ₀: the scalar route
+            x[:, i] = dls_solve(np.asfortranarray(a[:, :, i]), b[:, i].copy())
+        return x
+
+
+def _pivot_order(a: np.ndarray) -> np.ndarray:
+    """The row order partial pivoting takes for each of the (m, m, N) matrices, (m, N)."""
+    m, _, n = a.shape
+    work = a.copy()
+    order = np.repeat(np.arange(m)[:, None], n, axis=1)
+    cols = np.arange(n)
+    for k in range(m):
+        piv = k + np.argmax(np.abs(work[k:, k]), axis=0)
+        rows, o = work[k].copy(), order[k].copy()
+        work[k] = work[piv, :, cols].T
+        work[piv, :, cols] = rows.T
+        order[k] = order[piv, cols]
+        order[piv, cols] = o
+        work[k + 1 :, k:] -= (work[k + 1 :, k] / work[k, k])[:, None] * work[k, k:][None]
+    return order
+
+
+def _solve_permuted(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian elimination on a (m, m, N) and b (m, N) with the rows in the order given, no pivot search;
+    (x, weak) with weak (N,) where a pivot fell below 1e-3 of its row's largest entry (x is not good there)."""
+    m, _, n = a.shape
+    aug = np.empty((m, m + 1, n))
+    aug[:, :m] = a
+    aug[:, m] = b
+    scale = np.abs(a).max(axis=1)  # (m, N)
+    weak = np.zeros(n, dtype=bool)
+    for k in range(m):
+        pivot = aug[k, k]
+        weak |= ~(np.abs(pivot) > 1e-3 * scale[k])
+        if k + 1 < m:
+            aug[k + 1 :, k:] -= (aug[k + 1 :, k] / np.where(weak, 1.0, pivot))[:, None] * aug[k, k:][None]
+    x = np.empty((m, n))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x[m - 1] = aug[m - 1, m] / aug[m - 1, m - 1]
+        for k in range(m - 2, -1, -1):
+            x[k] = (aug[k, m] - (aug[k, k + 1 : m] * x[k + 1 :]).sum(axis=0)) / aug[k, k]
+    return x, weak

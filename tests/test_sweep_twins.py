@@ -164,3 +164,20 @@ def test_lowpass_batch_is_lowpass_per_condition() -> None:
         y = batch(x, active)
         for i in np.flatnonzero(active):
             assert y[:, i].tolist() == scalars[i](x[:, i].tolist())
+
+
+def test_the_tick_by_tick_solver_answers_as_dls_solve() -> None:
+    """DlsSolverBatch along drifting systems (eq. 20 in a correction) that cross σ₀ both ways."""
+    m = 64
+    base = RNG.normal(0.0, 1.0, (6, 6, m))
+    u, _, vt = np.linalg.svd(base.transpose(2, 0, 1))
+    solver = kin.DlsSolverBatch()
+    for step in range(60):
+        sv = np.linspace(1.0, 0.12, 6)[None].repeat(m, 0)
+        sv[:, -1] = 0.12 - 0.0017 * step * (np.arange(m) % 3 == 0)  # a third of them drift through σ₀ = 0.04
+        a = np.einsum("nij,nj,njk->ikn", u, sv, vt) + 1e-4 * step * base
+        b = RNG.normal(size=(6, m))
+        x = solver.solve(a, b)
+        for i in range(m):
+            ref = kin.dls_solve(np.asfortranarray(a[:, :, i]), b[:, i].copy())
+            assert np.abs(x[:, i] - ref).max() <= 1e-11 * max(1.0, np.abs(ref).max()), (step, i)

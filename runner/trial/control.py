@@ -536,16 +536,16 @@ class StepGeometryBatch:
         self.n1, self.n2 = gv[0, 2] / safe, gv[1, 2] / safe
 
 
-def haptic_step_from_geometry_batch(geo: StepGeometryBatch, t0, t1, t_valve_rows, *, beta, spin_rate):
+def haptic_step_from_geometry_batch(geo: StepGeometryBatch, t0, t1, t_valve_rows, *, beta, spin_rate, solver=None):
     """The rest of `haptic_step` for N conditions: (ω^R (3, N), q̇ (7, N), V, V̇) from the geometry, τ_xy (eq. 30
-    drops τ_z) and β, each (N,)."""
+    drops τ_z) and β, each (N,). `solver`: a `kin.DlsSolverBatch` carried from tick to tick, for speed."""
     n1, n2 = geo.n1, geo.n2
     zero = np.zeros_like(n1)
     w0, w1, w2 = omega_in_valve_batch(n1, n2, t0, t1, zero, beta)  # eqs. 14–18
     r = t_valve_rows
     omega_r = np.stack([r[0, 0] * w0 + r[0, 1] * w1 + r[0, 2] * w2, r[1, 0] * w0 + r[1, 1] * w1 + r[1, 2] * w2,
                         r[2, 0] * w0 + r[2, 1] * w1 + r[2, 2] * w2])  # eq. 19  # fmt: skip
-    qd = kin.joint_velocities_batch(geo.jac, omega_r, spin_rate)  # eq. 20
+    qd = kin.joint_velocities_batch(geo.jac, omega_r, spin_rate, solver)  # eq. 20
     nd1, nd2 = n_dot_batch(n1, n2, t0, t1, zero, beta)
     return omega_r, qd, 0.5 * (n1 * n1 + n2 * n2), n1 * nd1 + n2 * nd2
 

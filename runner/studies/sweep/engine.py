@@ -335,10 +335,15 @@ def run_batch(items: Sequence[tuple[Protocol, Trial]], *, record: bool = False) 
     return _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
 
 
+def _pick(mask: np.ndarray, full: bool, new: np.ndarray, old: np.ndarray) -> np.ndarray:
+    """new where mask, old elsewhere (`full`: the mask is all true, new as it is)."""
+    return new if full else np.where(mask, new, old)
+
+
 def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record):
     n = prm.n
     rows_v = prm.valve_rows
-    grasp_steps = int(math.ceil(GRIPPER_SETTLE_S / float(prm.dt.min()))) + 2
+    grasp_steps = math.ceil(GRIPPER_SETTLE_S / float(prm.dt.min())) + 2
     correct_steps = int(np.max(np.floor((prm.duration_s + 1e-9) / prm.dt))) + 2
     steps = grasp_steps + correct_steps
     t_end_grasp = ((first_tick * prm.period_ns) * 1e-9) + GRIPPER_SETTLE_S
@@ -350,6 +355,7 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
     grasp_point = np.zeros((3, n))
     lowpass = LowPassBatch(STOP_FILTER_CUTOFF_HZ, prm.rate_hz)
     adm = AdmittanceBatch(prm.rate_limited, prm.beta, prm.beta_max, prm.max_rate)
+    solver = kin.DlsSolverBatch()
     z_ref = np.zeros((3, n))
     n_ref = np.zeros((2, n))
     t_start = np.full(n, np.nan)
@@ -364,118 +370,122 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
     buf_at = 0
     monitors: dict[int, SafetyMonitor] = {}
     cos_limit = np.cos(np.radians(prm.max_correction_deg))
+    zeros = np.zeros(n)
+    stop_enabled = prm.stop_radius > 0.0
     for s in range(steps):
         if not alive.any():
             break
         if s - buf_at >= buf.shape[0]:  # the next NOISE_CHUNK rows of every condition's stream
             buf = noise.block(NOISE_CHUNK, np.arange(n))
             buf_at = s
-        e = buf[s - buf_at]  # (6, N)
         g = first_tick + s
         t_s = (g * prm.period_ns) * 1e-9
         act = alive
+        full = bool(act.all())
         # sense: the arm moves toward its goal, its true joints deflect under the last contact torque
-        q_t = np.where(act, advance_batch(q_t, prm.dt, goal=q_cmd, qd_cmd=qd_cmd, cap_rad_s=prm.arm_cap,
-                                          position_mode=prm.position_mode), q_t)  # fmt: skip
+        q_t = _pick(act, full, advance_batch(q_t, prm.dt, goal=q_cmd, qd_cmd=qd_cmd, cap_rad_s=prm.arm_cap,
+                                             position_mode=prm.position_mode), q_t)  # fmt: skip
         axes, _, cols, p = kin.chain_batch((q_t + prm.offsets) + d, prm.tool)
         d_new = deflection_batch(axes, m, prm.stiffness)
         q_meas = q_t + d_new
         if s == 0:  # the fingers close on the first grasp tick: they centre the valve where the tool is
             grasp_point = tool_in_valve_batch(cols, p, rows_v)[2]
         force, tau, m_new, _, _ = contact_batch(cols, p, rows_v, grasp_point, prm.contact)
-        v, sat = sensor_sample_batch(np.concatenate([force, tau]), prm.bias, e, prm.limit)
+        v, sat = sensor_sample_batch(np.concatenate([force, tau]), prm.bias, buf[s - buf_at], prm.limit)
         torque = v[3:]
-        q_bad = act & ~np.isfinite(q_meas).all(axis=0)
-        s_bad = act & ~q_bad & _sensor_trips(v, sat, prm)
-        for i in np.flatnonzero(q_bad | s_bad):
-            mon = monitors.setdefault(int(i), SafetyMonitor(prm.limits(int(i))))
-            reason = ("arm reports non-finite joint positions" if q_bad[i]
-                      else _sensor_reason(int(i), prm, mon, bool(sat[i]), torque[:, i]))  # fmt: skip
-            ends.end(int(i), "aborted", reason or "")
-        act = act & ~(q_bad | s_bad)
-        d = np.where(act, d_new, d)
-        m = np.where(act, m_new, m)
-        # grasp: hold still (q̇ = 0) until GRIPPER_SETTLE_S has passed
+        q_bad = ~np.isfinite(q_meas).all(axis=0)
+        tripped = act & (q_bad | _sensor_trips(v, sat, prm))
+        if tripped.any():
+            for i in np.flatnonzero(tripped):
+                mon = monitors.setdefault(int(i), SafetyMonitor(prm.limits(int(i))))
+                reason = ("arm reports non-finite joint positions" if q_bad[i]
+                          else _sensor_reason(int(i), prm, mon, bool(sat[i]), torque[:, i]))  # fmt: skip
+                ends.end(int(i), "aborted", reason or "")
+            act = act & ~tripped
+            full = False
+        d = _pick(act, full, d_new, d)
+        m = _pick(act, full, m_new, m)
         grasping = act & in_grasp
-        # correct
         cor = act & in_correct
         if cor.any():
+            cfull = full and bool(in_correct.all())
             first = cor & np.isnan(t_start)
-            t_start = np.where(first, t_s, t_start)
+            any_first = bool(first.any())
+            if any_first:
+                t_start = np.where(first, t_s, t_start)
             t_c = t_s - t_start
             tx, ty = torque[0], torque[1]
             fxy = lowpass(np.stack([tx, ty]), cor)
             radius = np.hypot(fxy[0], fxy[1])
             beta = adm.beta(np.hypot(tx, ty), radius, cor)
             geo = StepGeometryBatch(q_meas, rows_v, prm.tool)
-            facing_bad = cor & ~geo.facing
-            for i in np.flatnonzero(facing_bad):
-                ends.end(int(i), "failed", f"ValueError: tool axis has z_V component {geo.gv[2, 2, i]:.3g}: "
-                         "the gripper does not face the valve")  # fmt: skip
-            cor &= ~facing_bad
-            rpb = _rate_per_beta(geo.n1, geo.n2, tx, ty, np.zeros(n))
+            if not geo.facing.all():
+                for i in np.flatnonzero(cor & ~geo.facing):
+                    ends.end(int(i), "failed", f"ValueError: tool axis has z_V component {geo.gv[2, 2, i]:.3g}: "
+                             "the gripper does not face the valve")  # fmt: skip
+                cor &= geo.facing
+                cfull = False
+            rpb = _rate_per_beta(geo.n1, geo.n2, tx, ty, zeros)
             beta = adm.limit(beta, rpb, cor)
-            _, qd, v_lyap, v_dot = haptic_step_from_geometry_batch(geo, tx, ty, rows_v, beta=beta, spin_rate=prm.spin)
+            _, qd, v_lyap, v_dot = haptic_step_from_geometry_batch(geo, tx, ty, rows_v, beta=beta, spin_rate=prm.spin,
+                                                                   solver=solver)  # fmt: skip
             sq = np.sqrt(geo.n1 * geo.n1 + geo.n2 * geo.n2 + 1.0)
             axis = np.stack([geo.n1 / sq, geo.n2 / sq, 1.0 / sq])  # safety._axis
-            z_ref = np.where(first, axis, z_ref)
-            n_ref = np.where(first, np.stack([geo.n1, geo.n2]), n_ref)
+            if any_first:
+                z_ref = np.where(first, axis, z_ref)
+                n_ref = np.where(first, np.stack([geo.n1, geo.n2]), n_ref)
             cos = axis[0] * z_ref[0] + axis[1] * z_ref[1] + axis[2] * z_ref[2]
-            # check_correction: the angle beyond the limit (acos is decreasing: compare the cosines, then
-            # let the scalar check decide the borderline ones and word the reason)
+            # check_correction, check_command, check_position: cheap tests that let every safe condition
+            # through; the scalar checks decide the rest (and word the reasons)
             suspect = cor & ~(cos > cos_limit + 1e-12)
-            trips = np.zeros(n, dtype=bool)
-            for i in np.flatnonzero(suspect):
-                mon = monitors.setdefault(int(i), SafetyMonitor(prm.limits(int(i))))
-                mon.set_reference_axis((float(n_ref[0, i]), float(n_ref[1, i])))
-                reason = mon.check_correction((float(geo.n1[i]), float(geo.n2[i])))
-                if reason:
-                    ends.end(int(i), "aborted", reason)
-                    trips[i] = True
             speed = np.abs(qd).max(axis=0)
-            fast = cor & ~trips & ~(speed <= prm.max_joint_speed)
-            for i in np.flatnonzero(fast):
-                reason = SafetyMonitor(prm.limits(int(i))).check_command(qd[:, i])
-                ends.end(int(i), "aborted", reason or "")
-                trips[i] = True
+            fast = cor & ~(speed <= prm.max_joint_speed)
             q_next = q_cmd + qd * prm.dt
-            beyond = cor & ~trips & (kin.joint_limit_violations_batch(q_next, margin_rad=PLAN_MARGIN_RAD) >= 0)
-            for i in np.flatnonzero(beyond):
-                ends.end(int(i), "aborted", SafetyMonitor(prm.limits(int(i))).check_position(q_next[:, i]) or "")
-                trips[i] = True
+            beyond = cor & (kin.joint_limit_violations_batch(q_next, margin_rad=PLAN_MARGIN_RAD) >= 0)
+            over_cap = cor & ~prm.position_mode & (np.abs(qd) > prm.arm_cap + 1e-12).any(axis=0)
+            trips = np.zeros(n, dtype=bool)
+            if (suspect | fast | beyond | over_cap).any():
+                for i in np.flatnonzero(suspect | fast | beyond | over_cap).tolist():
+                    reason, status = _command_checks(i, prm, monitors, n_ref[:, i], (geo.n1[i], geo.n2[i]), qd[:, i],
+                                                     q_next[:, i])  # fmt: skip
+                    if reason:
+                        ends.end(i, status, reason)
+                        trips[i] = True
+                cfull = cfull and not trips.any()
             ok = cor & ~trips
-            over_cap = ok & ~prm.position_mode & (np.abs(qd) > prm.arm_cap + 1e-12).any(axis=0)
-            for i in np.flatnonzero(over_cap):  # SimArm.send_joint_velocities refuses it: the trial fails
-                j = int(np.argmax(np.abs(qd[:, i]) > prm.arm_cap[:, i] + 1e-12))
-                ends.end(int(i), "failed", f"JointLimitError: joint {j + 1} speed {math.degrees(qd[j, i]):.1f}°/s "
-                         f"exceeds the cap {math.degrees(prm.arm_cap[j, i]):.1f}°/s; command not sent")  # fmt: skip
-            ok &= ~over_cap
-            q_cmd = np.where(ok, q_next, q_cmd)
-            qd_cmd = np.where(ok, qd, qd_cmd)
+            q_cmd = _pick(ok, cfull, q_next, q_cmd)
+            qd_cmd = _pick(ok, cfull, qd, qd_cmd)
             # what the log's /controller/state gets for this tick
-            _, _, theta = spin_angle_batch(geo.gv[0, 0], geo.gv[1, 0], geo.gv[2, 0], geo.gv[0, 2], geo.gv[1, 2],
-                                           np.where(geo.facing, geo.gv[2, 2], 1.0))  # fmt: skip
-            theta_u = np.where(first, theta, theta_u + _remainder_2pi(theta - theta_u))
+            gv = geo.gv
+            _, _, theta = spin_angle_batch(gv[0, 0], gv[1, 0], gv[2, 0], gv[0, 2], gv[1, 2],
+                                           np.where(geo.facing, gv[2, 2], 1.0))  # fmt: skip
+            theta_u = theta_u + _remainder_2pi(theta - theta_u)
+            if any_first:
+                theta_u = np.where(first, theta, theta_u)
             values = {"t_s": t_s, "theta_rad": theta_u, "n1": geo.n1, "n2": geo.n2, "tau_x_nm": tx, "tau_y_nm": ty,
                       "beta": beta, "V": v_lyap, "V_dot": v_dot, "tau_radius_filtered_nm": radius,
                       "correction_rate_rad_s": beta * rpb}  # fmt: skip
             for f in fields:
-                trace[f][s] = np.where(ok, values[f], np.nan)
-            first_logged = np.where(ok & (first_logged < 0), s, first_logged)
-            last_logged = np.where(ok, s, last_logged)
+                trace[f][s] = values[f] if cfull else np.where(ok, values[f], np.nan)
+            if any_first:
+                first_logged = np.where(ok & (first_logged < 0), s, first_logged)
+            last_logged = _pick(ok, cfull, np.full(n, s), last_logged)
             # the stop rule, then the correction budget
-            below = radius < prm.stop_radius
-            below_since = np.where(ok, np.where(below, np.where(np.isnan(below_since), t_c, below_since), np.nan),
-                                   below_since)
-            stop = (ok & (prm.stop_radius > 0.0) & ~np.isnan(below_since) & (t_c - below_since >= prm.stop_hold)
-                    & (t_c >= prm.stop_min))  # fmt: skip
-            budget = ok & (t_c + prm.dt > prm.duration_s + 1e-9)
-            for i in np.flatnonzero(stop | budget):
-                ends.end(int(i), "finished", "")
+            ended = ok & (t_c + prm.dt > prm.duration_s + 1e-9)
+            if stop_enabled.any():
+                below = radius < prm.stop_radius
+                since = np.where(below, np.where(np.isnan(below_since), t_c, below_since), np.nan)
+                below_since = _pick(ok, cfull, since, below_since)
+                ended |= ok & stop_enabled & ~np.isnan(below_since) & (t_c - below_since >= prm.stop_hold) & (
+                    t_c >= prm.stop_min)
+            if ended.any():
+                for i in np.flatnonzero(ended):
+                    ends.end(int(i), "finished", "")
         # the grasp ends after the tick at which its time is up; the correction starts on the next tick
-        settled = grasping & (t_s >= t_end_grasp)
-        in_grasp &= ~settled
-        in_correct |= settled
+        if grasping.any():
+            settled = grasping & (t_s >= t_end_grasp)
+            in_grasp &= ~settled
+            in_correct |= settled
         alive = ~ends.done
     rows, traces = [], []
     for i in range(n):
@@ -487,6 +497,22 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
         if record:
             traces.append(tr)
     return BatchOutput(rows, traces if record else None)
+
+
+def _command_checks(i: int, prm: _Params, monitors: dict, n_ref, n, qd: np.ndarray, q_next: np.ndarray):
+    """The trial's checks after the law, in its order, for condition i: (reason, status) or ("", "")."""
+    mon = monitors.setdefault(i, SafetyMonitor(prm.limits(i)))
+    mon.set_reference_axis((float(n_ref[0]), float(n_ref[1])))
+    reason = mon.check_correction((float(n[0]), float(n[1]))) or mon.check_command(qd) or mon.check_position(q_next)
+    if reason:
+        return reason, "aborted"
+    if not prm.position_mode[i]:  # SimArm.send_joint_velocities refuses a speed past its cap: the trial fails
+        over = np.abs(qd) > prm.arm_cap[:, i] + 1e-12
+        if over.any():
+            j = int(np.argmax(over))
+            return (f"JointLimitError: joint {j + 1} speed {math.degrees(qd[j]):.1f}°/s exceeds the cap "
+                    f"{math.degrees(prm.arm_cap[j, i]):.1f}°/s; command not sent"), "failed"  # fmt: skip
+    return "", ""
 
 
 _TWO_PI = 2.0 * math.pi

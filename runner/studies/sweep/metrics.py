@@ -36,15 +36,10 @@ except ImportError:  # pragma: no cover - until issue 15's change is merged: its
         t_j − t_k ≥ hold_s; NaN if there is none."""
         t = np.asarray(t_s, dtype=float)
         below = np.asarray(radius_nm, dtype=float) < threshold_nm
-        k = None
-        for i in range(t.size):
-            if not below[i]:
-                k = None
-                continue
-            k = i if k is None else k
-            if t[i] - t[k] >= hold_s:
-                return float(t[k])
-        return math.nan
+        edges = np.diff(np.concatenate([[False], below, [False]]).astype(np.int8))
+        starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1  # runs of samples below
+        held = np.flatnonzero(t[stops] - t[starts] >= hold_s) if starts.size else starts
+        return float(t[starts[held[0]]]) if held.size else math.nan
 
 
 ROW_METRICS = ("convergence_time_s", "end_n", "end_tilt_deg", "peak_torque_xy_nm", "peak_correction_rate_deg_s")
