@@ -32,6 +32,7 @@ from runner.cli import (  # noqa: E402
     run,
     session,
     sim,
+    sweep,
 )
 
 run.register(app)
@@ -52,6 +53,7 @@ robot.register(app)
 netft.register(app)
 sim.register(app)
 admittance.register(app)
+sweep.register(app)
 
 
 def main() -> None:
