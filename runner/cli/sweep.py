@@ -22,7 +22,7 @@ EXIT_INCOMPLETE, EXIT_BAD_INPUT = 1, 2
 
 def sweep(
     spec_path: Path = typer.Argument(..., metavar="SPEC", help="The sweep spec (TOML; docs/sweep.md)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Directory for results.parquet, sweep.json, summary.md, figures/."),
+    out: Path = typer.Option(..., "--out", "-o", help="Directory for results.parquet, sweep.json, summary.md."),
     workers: int | None = typer.Option(None, "--workers", min=1, help="Local worker processes (default: the cores)."),
     scheduler: str | None = typer.Option(
         None, "--scheduler", metavar="ADDRESS", help="A Dask scheduler (tcp://HOST:PORT): run the batches there."
@@ -58,8 +58,9 @@ def sweep(
     task = progress.add_task("batches", total=None)
 
     def planned(conditions: int, batches: int, todo: int) -> None:
-        console.print(f"{spec.name}: {conditions} conditions in {batches} batches of ≤ {spec.batch_size}"
-                      + (f", {todo} to run" if todo != batches else "") + f" (engine {engine})", highlight=False)  # fmt: skip
+        todo_text = f", {todo} to run" if todo != batches else ""
+        console.print(f"{spec.name}: {conditions} conditions in {batches} batches of ≤ {spec.batch_size}{todo_text} "
+                      f"(engine {engine})", highlight=False)  # fmt: skip
         progress.update(task, total=batches, completed=batches - todo)
 
     def batch_done(batch: int, done: int, total: int) -> None:

@@ -99,8 +99,8 @@ def outcome_of(status: str, reason: str, converged: bool) -> str:
 
 
 def _row(protocol: Protocol, status: str, reason: str, trace: dict[str, np.ndarray]) -> dict:
-    m = condition_metrics(protocol, trace["t_s"], trace["tau_radius_filtered_nm"], trace["n1"], trace["n2"],
-                          trace["theta_rad"], trace["tau_x_nm"], trace["tau_y_nm"], trace["correction_rate_rad_s"])  # fmt: skip
+    m = condition_metrics(protocol, *(trace[f] for f in ("t_s", "tau_radius_filtered_nm", "n1", "n2", "theta_rad",
+                                                         "tau_x_nm", "tau_y_nm", "correction_rate_rad_s")))
     outcome = outcome_of(status, reason, math.isfinite(m["convergence_time_s"]))
     if outcome != CONVERGED:
         m["convergence_time_s"] = math.nan
@@ -165,7 +165,8 @@ class _Params:
         self.position_mode = np.array([p.arm.command_mode == "position" for p in ps])
         self.move_cap = _col([min(p.arm.max_joint_speed_rad_s, p.safety.max_joint_speed_rad_s) for p in ps])
         # SimArm.speed_cap_rad_s per joint: (7, N)
-        self.arm_cap = np.minimum(kin.JOINT_SPEED_LIMITS_RAD_S[:, None], _col([p.arm.max_joint_speed_rad_s for p in ps]))
+        arm_speed = _col([p.arm.max_joint_speed_rad_s for p in ps])
+        self.arm_cap = np.minimum(kin.JOINT_SPEED_LIMITS_RAD_S[:, None], arm_speed)
         self.max_torque = _col([p.safety.max_torque_nm for p in ps])
         self.max_correction_deg = _col([p.safety.max_correction_deg for p in ps])
         self.max_joint_speed = _col([p.safety.max_joint_speed_rad_s for p in ps])
@@ -205,13 +206,10 @@ class _Ends:
 def _plan(prm: _Params, ends: _Ends) -> tuple[np.ndarray, np.ndarray]:
     """`plan_joint_targets` and `planned_targets`' margins for every condition: (q_pre, q_grasp) (7, N)."""
     home = np.repeat(kin.HOME_Q_RAD[:, None], prm.n, axis=1)
-    down = np.stack([t @ kin.transform(np.eye(3), [0, 0, -p.arm.approach_offset_m])
-                     for p, t in zip(prm.protocols, prm.t_valve.transpose(2, 0, 1), strict=True)], axis=-1)  # fmt: skip
-    grasp = np.stack([grasp_pose(p, tr, t) for p, tr, t in zip(prm.protocols, prm.trials, prm.t_valve.transpose(2, 0, 1),
-                                                                strict=True)], axis=-1)  # fmt: skip
-    pre = np.stack([grasp_pose(p, tr, t, standoff_m=p.arm.approach_offset_m)
-                    for p, tr, t in zip(prm.protocols, prm.trials, prm.t_valve.transpose(2, 0, 1), strict=True)],
-                   axis=-1)  # fmt: skip
+    each = list(zip(prm.protocols, prm.trials, prm.t_valve.transpose(2, 0, 1), strict=True))
+    down = np.stack([t @ kin.transform(np.eye(3), [0, 0, -p.arm.approach_offset_m]) for p, _, t in each], axis=-1)
+    grasp = np.stack([grasp_pose(p, tr, t) for p, tr, t in each], axis=-1)
+    pre = np.stack([grasp_pose(p, tr, t, standoff_m=p.arm.approach_offset_m) for p, tr, t in each], axis=-1)
     aligned, ok1 = kin.inverse_kinematics_batch(down, home, prm.tool)
     q_grasp, ok2 = kin.inverse_kinematics_batch(grasp, aligned, prm.tool)
     q_pre, ok3 = kin.inverse_kinematics_batch(pre, q_grasp, prm.tool)

@@ -70,8 +70,9 @@ def prepare(directory: Path, spec: SweepSpec, engine_name: str, *, resume: bool)
     if resume:
         meta = results.read_sweep_json(directory)
         if meta.get("spec_sha256") != spec.sha256():
-            raise results.ResultsError(f"{directory} holds a sweep of another spec (hash {meta.get('spec_sha256')!s:.12}, "
-                                       f"this spec {spec.sha256():.12}): use a new --out, or the same spec")  # fmt: skip
+            theirs = str(meta.get("spec_sha256"))[:12]
+            raise results.ResultsError(f"{directory} holds a sweep of another spec (hash {theirs}, this spec "
+                                       f"{spec.sha256()[:12]}): use a new --out, or the same spec")  # fmt: skip
         if meta.get("engine") != engine_name:
             raise results.ResultsError(f"{directory} was run with --engine {meta.get('engine')}: resume it with that")
         return meta

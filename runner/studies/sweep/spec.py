@@ -239,8 +239,8 @@ def _axis(source: str, key: str, spec: object, design: str, base: Protocol, keys
     else:
         close = difflib.get_close_matches(key, [*CASE_AXES, VALVE_AXIS, *keys], n=1, cutoff=0.6)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
-        reason = (f"the protocol has no key {key!r}{hint}" if "." in key else
-                  f"unknown axis{hint}: use tilt_x0_deg, tilt_y0_deg, valve_position or a dotted protocol key")  # fmt: skip
+        axes = "tilt_x0_deg, tilt_y0_deg, valve_position or a dotted protocol key"
+        reason = f"the protocol has no key {key!r}{hint}" if "." in key else f"unknown axis{hint}: use {axes}"
         raise SpecError(source, where, reason)
     if isinstance(spec, list):
         if not spec:
