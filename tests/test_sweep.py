@@ -1,0 +1,288 @@
+"""valve sweep: the spec's checks, the designs, the batch engine against the per-trial dry run, the files,
+resume after a kill, and the rows against `valve analyze` of the same condition's log."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from runner.cli import app
+from runner.studies.sweep import design, engine, results
+from runner.studies.sweep.run import run_sweep
+from runner.studies.sweep.spec import SpecError, load_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+HARDWARE = ROOT / "protocols" / "paper-hardware.toml"
+RUNNER = CliRunner()
+
+
+def _protocol(tmp_path: Path, extra: str = "") -> Path:
+    """The hardware protocol with a short correction, a rate-limited ceiling and (optionally) more."""
+    text = HARDWARE.read_text(encoding="utf-8").replace("duration_s = 47.0", "duration_s = 6.0")
+    text = text.replace('admittance = "constant"', 'admittance = "constant"\nbeta_max = 2.5')
+    path = tmp_path / "short.toml"
+    path.write_text(text + extra, encoding="utf-8")
+    return path
+
+
+def _spec(tmp_path: Path, body: str, *, name: str = "t", protocol: Path | None = None) -> Path:
+    proto = protocol or _protocol(tmp_path)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f'name = "{name}"\nprotocol = "{proto.name}"\n{body}', encoding="utf-8")
+    return path
+
+
+# The spec's checks ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("body", "expected"),
+    [
+        ('design = "grid"\ncolour = 1\n[axes]\ntilt_x0_deg = [0.0]', "colour: unknown key"),
+        ('[axes]\ntilt_z0_deg = [1.0]', "axes.tilt_z0_deg: unknown axis (did you mean 'tilt_y0_deg'?)"),
+        ('[axes]\n"controller.betta" = [0.1]', "the protocol has no key 'controller.betta' (did you mean 'controller.beta'?)"),
+        ('[axes]\n"controller.beta" = []', 'axes."controller.beta" = []: is empty'),
+        ('[axes]\ntilt_x0_deg = { start = 0.0, stop = 1.0, num = 0 }', "num must be an integer >= 1"),
+        ('[axes]\n"controller.beta" = [0.1, -0.5]', 'axes."controller.beta" = -0.5: must be > 0'),
+        ('[axes]\n"controller.rate_hz" = [100, 2000]', 'axes."controller.rate_hz" = 2000: must be in [1, 1000]'),
+        ('[axes]\nvalve_position = ["A", "Z"]', 'axes.valve_position = "Z": not a valve position of the protocol (it has A, B, C)'),
+        ('[axes]\ntilt_y0_deg = [10.0, 50.0]', "axes.tilt_y0_deg = 50.0: must be in [-45, 45] (degrees)"),
+        ('[axes]\n"controller.beta" = { min = 0.1, max = 0.3 }', "{ min, max } is for sobol / lhs / random"),
+        ('design = "sobol"\nsamples = 8\n[axes]\ntilt_x0_deg = { start = 0.0, stop = 1.0, num = 3 }', "is a grid axis"),
+        ('design = "lhs"\n[axes]\ntilt_x0_deg = { min = 0.0, max = 1.0 }', "samples = 0: design 'lhs' needs samples >= 1"),
+        ('design = "random"\nsamples = 4\n[axes]\n"sim.k_n_per_m" = { min = 0.0, max = 10.0, log = true }',
+         "a log-uniform axis needs min > 0"),
+        ('[axes]\n"controller.admittance" = ["constant", "adaptive"]', 'axes."controller.admittance" = "adaptive": must be one of'),
+        ('[axes]\n"controller.beta" = [0.1, 3.0]\n"controller.admittance" = ["rate-limited"]',
+         "condition 1 (controller.beta = 3.0, controller.admittance = 'rate-limited'): the protocol refuses it"),
+    ],
+)
+def test_bad_specs_are_refused_naming_the_file_the_axis_and_the_value(tmp_path, body, expected) -> None:
+    path = _spec(tmp_path, body)
+    out = tmp_path / "out"
+    result = RUNNER.invoke(app, ["sweep", str(path), "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    text = " ".join(result.output.split())
+    assert str(path) in text and expected in text, text
+    assert "Traceback" not in result.output
+    assert not out.exists()  # nothing written
+
+
+def test_a_spec_whose_protocol_is_missing_is_refused(tmp_path) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text('name = "s"\nprotocol = "nowhere.toml"\n[axes]\ntilt_x0_deg = [0.0]\n', encoding="utf-8")
+    with pytest.raises(SpecError, match=r"s\.toml: protocol = \"nowhere.toml\": cannot read"):
+        load_spec(path)
+
+
+def test_the_example_spec_is_the_41_by_41_tilt_map() -> None:
+    spec = load_spec(ROOT / "protocols" / "sweeps" / "tilt-map.toml")
+    values = design.design_values(spec)
+    assert len(values) == 1681 == design.count(spec)
+    assert values[0] == {"tilt_x0_deg": -20.0, "tilt_y0_deg": -20.0}
+    assert values[1] == {"tilt_x0_deg": -20.0, "tilt_y0_deg": -19.0}  # the first axis varies slowest
+    assert values[-1] == {"tilt_x0_deg": 20.0, "tilt_y0_deg": 20.0}
+    c = design.make_condition(spec, 42, values[42])
+    assert c.trial.valve.name == "A" and c.trial.seed == 42
+    assert (c.trial.case.tilt_x0_deg, c.trial.case.tilt_y0_deg) == (-19.0, -19.0)
+
+
+@pytest.mark.parametrize("kind", ["sobol", "lhs", "random"])
+def test_sampled_designs_fill_their_ranges_reproducibly(tmp_path, kind) -> None:
+    body = (f'design = "{kind}"\nsamples = 64\nseed = 3\n[axes]\n"sim.k_n_per_m" = {{ min = 500.0, max = 4000.0, '
+            'log = true }\n"controller.rate_hz" = { min = 50, max = 200 }\nvalve_position = ["A", "C"]\n')
+    spec = load_spec(_spec(tmp_path, body))
+    a, b = design.design_values(spec), design.design_values(spec)
+    assert a == b and len(a) == 64
+    k = np.array([v["sim.k_n_per_m"] for v in a])
+    assert k.min() >= 500.0 and k.max() <= 4000.0
+    assert np.mean(k < math.sqrt(500.0 * 4000.0)) == pytest.approx(0.5, abs=0.15)  # log-uniform: the median
+    assert all(isinstance(v["controller.rate_hz"], int) and 50 <= v["controller.rate_hz"] <= 200 for v in a)
+    assert {v["valve_position"] for v in a} == {"A", "C"}
+    assert design.check_all(spec) == 64
+
+
+# The batch engine against the per-trial dry run ------------------------------------------------------
+
+AGREEMENT_SPEC = """design = "random"
+samples = 24
+seed = 11
+[axes]
+tilt_x0_deg = { min = -20.0, max = 20.0 }
+tilt_y0_deg = { min = -20.0, max = 20.0 }
+valve_position = ["A", "B", "C"]
+"controller.beta" = { min = 0.1, max = 1.5 }
+"controller.spin_rate_rad_s" = { min = 0.3, max = 1.0 }
+"controller.admittance" = ["constant", "rate-limited"]
+"controller.stop.torque_radius_nm" = [0.0, 0.004]
+"controller.rate_hz" = [100, 100, 200]
+"sim.k_n_per_m" = { min = 600.0, max = 3000.0, log = true }
+"sim.torque_noise_nm" = { min = 0.0003, max = 0.003 }
+"sim.joint_stiffness_nm_per_rad" = [0.0, 400.0]
+"sim.calibration_offsets_deg" = [[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.5, 0.0, -0.8, 0.0, 0.6, 0.0]]
+"arm.command_mode" = ["position", "velocity"]
+"safety.max_correction_deg" = [25.0, 25.0, 6.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def agreement(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("agree")
+    proto = _protocol(tmp, "")
+    text = proto.read_text(encoding="utf-8").replace("[controller.stop]", "[controller.stop]\nhold_s = 1.0")
+    proto.write_text(text, encoding="utf-8")
+    spec = load_spec(_spec(tmp, AGREEMENT_SPEC, protocol=proto))
+    conds = design.conditions(spec)
+    items = [(c.protocol, c.trial) for c in conds]
+    return conds, engine.run_batch(items, record=True), engine.run_trials(items)
+
+
+def test_the_batch_engine_reproduces_the_dry_run_condition_by_condition(agreement) -> None:
+    """24 random conditions, noise on: the same ticks, the same trajectories to 1e-9 (measured: ~1e-14), the same
+    ends. The engines differ only in rounding (numpy's atan2 and hypot, the 6×6 solve's order), and the
+    closed loop is stable, so the differences stay at the rounding level instead of growing."""
+    conds, batch, trial = agreement
+    outcomes = set()
+    for c, rb, rt, tb, tt in zip(conds, batch.rows, trial.rows, batch.traces, trial.traces, strict=True):
+        assert (rb["outcome"], rb["reason"]) == (rt["outcome"], rt["reason"]), c.values
+        outcomes.add(rb["outcome"])
+        assert np.array_equal(tb["t_s"], tt["t_s"]), c.values  # the same ticks, from the same start
+        for f in engine.TRACE_FIELDS:
+            scale = max(1.0, float(np.max(np.abs(tt[f])))) if len(tt[f]) else 1.0
+            assert np.max(np.abs(tb[f] - tt[f]), initial=0.0) <= 1e-9 * scale, (f, c.values)
+        for k in ("end_n", "end_tilt_deg", "peak_torque_xy_nm", "peak_correction_rate_deg_s"):
+            assert rb[k] == pytest.approx(rt[k], rel=1e-9, abs=1e-12, nan_ok=True), (k, c.values)
+        ct_b, ct_t = rb["convergence_time_s"], rt["convergence_time_s"]
+        assert (math.isnan(ct_b) and math.isnan(ct_t)) or ct_b == ct_t, c.values
+    assert {"converged", "not_converged", "tripped"} <= outcomes  # the conditions reach every kind of end
+
+
+def test_the_sweep_row_is_what_valve_analyze_says_of_the_condition_s_log(tmp_path) -> None:
+    from analysis import load_log
+    from analysis import metrics as am
+    from analysis.metrics import analyze_trial
+    from runner.lab.session import run_sim_trial
+
+    if not hasattr(am, "convergence_rule"):
+        pytest.skip("issue 15's one definition of convergence (analysis.metrics.convergence_rule) is not merged yet")
+    proto = _protocol(tmp_path)
+    text = proto.read_text(encoding="utf-8").replace("duration_s = 6.0", "duration_s = 30.0").replace(
+        "beta = 0.18", "beta = 0.9")
+    proto.write_text(text, encoding="utf-8")
+    body = '[axes]\ntilt_y0_deg = [-12.0, 4.0]\n"controller.beta" = [0.3, 0.9]\n'
+    spec = load_spec(_spec(tmp_path, body, protocol=proto))
+    conds = design.conditions(spec)
+    rows = engine.run_batch([(c.protocol, c.trial) for c in conds]).rows
+    converged = 0
+    for c, row in zip(conds, rows, strict=True):
+        result = run_sim_trial(c.protocol, c.trial, str(tmp_path / "logs"))
+        analysed = analyze_trial(load_log(Path(result.path))).row
+        assert analysed["converged"] == (row["outcome"] == "converged"), c.values
+        converged += analysed["converged"]
+        assert row["convergence_time_s"] == pytest.approx(analysed["convergence_time_s"], abs=1e-9, nan_ok=True)
+        assert row["end_n"] == pytest.approx(analysed["end_n"], rel=1e-9)
+    assert 0 < converged < len(conds)
+
+
+# Files, resume, interruption ---------------------------------------------------------------------------
+
+SMALL_SPEC = '''batch_size = 2
+[axes]
+tilt_x0_deg = [-8.0, 8.0]
+tilt_y0_deg = [-12.0, 0.0, 12.0]
+"controller.beta" = [0.18, 0.9]
+'''
+
+
+def _table(directory: Path):
+    return pq.read_table(directory / results.RESULTS_FILE).to_pandas()
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("small")
+    spec_path = _spec(tmp, SMALL_SPEC, name="small")
+    out = tmp / "whole"
+    outcome = run_sweep(load_spec(spec_path), out, workers=1)
+    return spec_path, out, outcome
+
+
+def test_a_sweep_writes_its_results_parts_summary_and_figures(small) -> None:
+    _, out, outcome = small
+    df = _table(out)
+    assert list(df.columns[:4]) == ["condition", "tilt_x0_deg", "tilt_y0_deg", "controller.beta"]
+    assert list(df.columns[4:11]) == ["outcome", "reason", "convergence_time_s", "end_n", "end_tilt_deg",
+                                      "peak_torque_xy_nm", "peak_correction_rate_deg_s"]  # fmt: skip
+    assert df["condition"].tolist() == list(range(12))
+    assert set(df["outcome"]) <= set(engine.OUTCOMES)
+    assert (df.loc[df["outcome"] == "converged", "reason"] == "").all()
+    assert df.loc[df["outcome"] != "converged", "convergence_time_s"].isna().all()
+    assert sorted(p.name for p in (out / "parts").iterdir()) == [f"part-{i:05d}.parquet" for i in range(6)]
+    meta = results.read_sweep_json(out)
+    assert meta["status"] == "finished" and meta["conditions"] == 12 and meta["engine"] == "batch"
+    assert sum(meta["counts"].values()) == 12 and meta["spec_sha256"] == load_spec(small[0]).sha256()
+    assert {p.name for p in outcome.figures} >= {"convergence-time-map.png", "outcome-map.png",
+                                                 "axis-controller-beta.png"}  # fmt: skip
+    assert "## Figures" in (out / "summary.md").read_text(encoding="utf-8")
+
+
+def test_a_killed_sweep_resumes_to_the_uninterrupted_table(small, tmp_path) -> None:
+    spec_path, whole, _ = small
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-c", "from runner.cli import main; main()", "sweep", str(spec_path), "--out", str(out),
+           "--workers", "1"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "parts").exists() or len(list((out / "parts").glob("part-*.parquet"))) < 2:
+            assert proc.poll() is None and time.monotonic() < deadline, "the sweep ended before it could be killed"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    written = len(list((out / "parts").glob("part-*.parquet")))
+    assert 2 <= written < 6 and not (out / "results.parquet").exists()
+    result = RUNNER.invoke(app, ["sweep", str(spec_path), "--out", str(out), "--resume", "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    assert f"{6 - written} to run" in result.output
+    a, b = _table(whole), _table(out)
+    assert b["condition"].tolist() == list(range(12))  # every condition exactly once
+    assert a.equals(b)  # row for row
+
+
+def test_resume_refuses_another_spec_and_a_fresh_run_refuses_a_used_directory(small, tmp_path) -> None:
+    spec_path, whole, _ = small
+    changed = tmp_path / "changed.toml"
+    changed.write_text(spec_path.read_text(encoding="utf-8").replace("0.9]", "1.2]"), encoding="utf-8")
+    (tmp_path / spec_path.name).write_text("")  # the protocol beside it
+    changed.write_text(changed.read_text(encoding="utf-8").replace('protocol = "short.toml"',
+                                                                   f'protocol = "{spec_path.parent / "short.toml"}"'))
+    result = RUNNER.invoke(app, ["sweep", str(changed), "--out", str(whole), "--resume"])
+    assert result.exit_code == 2 and "holds a sweep of another spec" in result.output
+    result = RUNNER.invoke(app, ["sweep", str(spec_path), "--out", str(whole)])
+    assert result.exit_code == 2 and "exists and is not empty" in result.output
+    result = RUNNER.invoke(app, ["sweep", str(spec_path), "--out", str(whole), "--resume", "--engine", "trial"])
+    assert result.exit_code == 2 and "--engine batch" in result.output
+
+
+def test_the_trial_engine_through_the_cli_agrees_with_the_batch_rows(small, tmp_path) -> None:
+    spec_path, whole, _ = small
+    out = tmp_path / "trial"
+    result = RUNNER.invoke(app, ["sweep", str(spec_path), "--out", str(out), "--engine", "trial", "--keep-logs",
+                                 "--workers", "2"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    a, b = _table(whole), _table(out)
+    assert (a["outcome"] == b["outcome"]).all() and (a["reason"] == b["reason"]).all()
+    assert np.allclose(a["end_n"], b["end_n"], rtol=1e-9) and np.allclose(
+        a["convergence_time_s"], b["convergence_time_s"], equal_nan=True)
+    assert len(list((out / "logs").glob("*.mcap"))) == 12
