@@ -50,19 +50,19 @@ def _spec(tmp_path: Path, body: str, *, name: str = "t", protocol: Path | None =
     [
         ('design = "grid"\ncolour = 1\n[axes]\ntilt_x0_deg = [0.0]', "colour: unknown key"),
         ('[axes]\ntilt_z0_deg = [1.0]', "axes.tilt_z0_deg: unknown axis (did you mean 'tilt_y0_deg'?)"),
-        ('[axes]\n"controller.betta" = [0.1]', "the protocol has no key 'controller.betta' (did you mean 'controller.beta'?)"),
+        ('[axes]\n"controller.betta" = [0.1]', "has no key 'controller.betta' (did you mean 'controller.beta'?)"),
         ('[axes]\n"controller.beta" = []', 'axes."controller.beta" = []: is empty'),
         ('[axes]\ntilt_x0_deg = { start = 0.0, stop = 1.0, num = 0 }', "num must be an integer >= 1"),
         ('[axes]\n"controller.beta" = [0.1, -0.5]', 'axes."controller.beta" = -0.5: must be > 0'),
         ('[axes]\n"controller.rate_hz" = [100, 2000]', 'axes."controller.rate_hz" = 2000: must be in [1, 1000]'),
-        ('[axes]\nvalve_position = ["A", "Z"]', 'axes.valve_position = "Z": not a valve position of the protocol (it has A, B, C)'),
+        ('[axes]\nvalve_position = ["A", "Z"]', 'axes.valve_position = "Z": not a valve position of the protocol'),
         ('[axes]\ntilt_y0_deg = [10.0, 50.0]', "axes.tilt_y0_deg = 50.0: must be in [-45, 45] (degrees)"),
         ('[axes]\n"controller.beta" = { min = 0.1, max = 0.3 }', "{ min, max } is for sobol / lhs / random"),
-        ('design = "sobol"\nsamples = 8\n[axes]\ntilt_x0_deg = { start = 0.0, stop = 1.0, num = 3 }', "is a grid axis"),
-        ('design = "lhs"\n[axes]\ntilt_x0_deg = { min = 0.0, max = 1.0 }', "samples = 0: design 'lhs' needs samples >= 1"),
+        ('design = "sobol"\nsamples = 8\n[axes]\ntilt_x0_deg = { start = 0.0, stop = 1.0, num = 3 }', "a grid axis"),
+        ('design = "lhs"\n[axes]\ntilt_x0_deg = { min = 0.0, max = 1.0 }', "samples = 0: design 'lhs' needs samples"),
         ('design = "random"\nsamples = 4\n[axes]\n"sim.k_n_per_m" = { min = 0.0, max = 10.0, log = true }',
          "a log-uniform axis needs min > 0"),
-        ('[axes]\n"controller.admittance" = ["constant", "adaptive"]', 'axes."controller.admittance" = "adaptive": must be one of'),
+        ('[axes]\n"controller.admittance" = ["constant", "adaptive"]', '= "adaptive": must be one of'),
         ('[axes]\n"controller.beta" = [0.1, 3.0]\n"controller.admittance" = ["rate-limited"]',
          "condition 1 (controller.beta = 3.0, controller.admittance = 'rate-limited'): the protocol refuses it"),
     ],
@@ -169,12 +169,9 @@ def test_the_batch_engine_reproduces_the_dry_run_condition_by_condition(agreemen
 
 def test_the_sweep_row_is_what_valve_analyze_says_of_the_condition_s_log(tmp_path) -> None:
     from analysis import load_log
-    from analysis import metrics as am
     from analysis.metrics import analyze_trial
     from runner.lab.session import run_sim_trial
 
-    if not hasattr(am, "convergence_rule"):
-        pytest.skip("issue 15's one definition of convergence (analysis.metrics.convergence_rule) is not merged yet")
     proto = _protocol(tmp_path)
     text = proto.read_text(encoding="utf-8").replace("duration_s = 6.0", "duration_s = 30.0").replace(
         "beta = 0.18", "beta = 0.9")

@@ -134,9 +134,9 @@ def _fmt(v: float, spec: str = ".3g") -> str:
 
 def summary_markdown(df: pd.DataFrame, spec: SweepSpec, meta: dict[str, Any], made: list[Path],
                      directory: Path) -> str:  # fmt: skip
-    from .metrics import convergence_rule
+    from analysis.convergence import convergence_rule
 
-    threshold, hold = convergence_rule(spec.base_protocol())
+    rule = convergence_rule(spec.base_protocol())
     n = len(df)
     counts = meta.get("counts", {})
     wall, sim = meta.get("wall_s", math.nan), meta.get("simulated_correction_s", math.nan)
@@ -152,8 +152,8 @@ def summary_markdown(df: pd.DataFrame, spec: SweepSpec, meta: dict[str, Any], ma
         "| outcome | conditions | share |", "|---|---|---|",
         *[f"| {o} | {counts.get(o, 0)} | {counts.get(o, 0) / n:.1%} |" for o in OUTCOMES],
         "",
-        f"Converged: the loop's filtered ‖τ_xy‖ stayed below {threshold:g} N·m for {hold:.2f} s "
-        "(analysis.metrics' definition, as `valve analyze`); the time is from the correction's first sample.",
+        f"Converged: {rule.describe()}, the loop's filtered ‖τ_xy‖ (analysis.convergence, as `valve run` and "
+        "`valve analyze` judge it); the time is from the correction's first sample.",
         "",
     ]  # fmt: skip
     conv = df[df["outcome"] == "converged"]["convergence_time_s"]
