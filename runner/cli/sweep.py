@@ -21,7 +21,9 @@ EXIT_INCOMPLETE, EXIT_BAD_INPUT = 1, 2
 
 
 def sweep(
-    spec_path: Path = typer.Argument(..., metavar="SPEC", help="The sweep spec (TOML; docs/sweep.md)."),
+    spec_path: Path = typer.Argument(
+        ..., metavar="SPEC", help="The sweep spec (TOML; docs/sweep.md), or a shipped one's name (tilt-map)."
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="Directory for results.parquet, sweep.json, summary.md."),
     workers: int | None = typer.Option(None, "--workers", min=1, help="Local worker processes (default: the cores)."),
     scheduler: str | None = typer.Option(
@@ -36,7 +38,7 @@ def sweep(
     from runner.studies.sweep.executor import ClusterError, require_cluster_extra
     from runner.studies.sweep.results import ResultsError
     from runner.studies.sweep.run import ENGINES, SweepObserver, run_sweep
-    from runner.studies.sweep.spec import SpecError, load_spec
+    from runner.studies.sweep.spec import SpecError, load_spec, resolve_spec
 
     if engine not in ENGINES:
         raise typer.BadParameter(f"must be one of {', '.join(ENGINES)}, got {engine!r}", param_hint="--engine")
@@ -47,6 +49,7 @@ def sweep(
             require_cluster_extra()
             if workers is not None:
                 console.print("[yellow]note:[/] --workers is the local pool's; the cluster's workers run the batches")
+        spec_path = resolve_spec(spec_path)
         spec = load_spec(spec_path)
     except (SpecError, ClusterError) as exc:
         error(escape(str(exc)))

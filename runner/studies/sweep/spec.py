@@ -142,15 +142,28 @@ def override(key: str, value: object) -> str:
 
 
 def _resolve_protocol(spec_path: Path, given: str) -> Path:
-    path = Path(given)
-    if not path.is_absolute():
-        path = spec_path.parent / path
-    if path.is_file():
+    """The protocol a spec names: a path relative to the spec file, else a shipped protocol's name."""
+    from protocols.shipped import resolve_protocol
+
+    path = Path(given) if Path(given).is_absolute() else spec_path.parent / given
+    if path.is_file() or "/" in given:
         return path
-    shipped = Path(schema.__file__).parent / f"{given}.toml"  # a shipped protocol by name
-    if "/" not in given and shipped.is_file():
-        return shipped
-    return path
+    try:
+        return resolve_protocol(given)
+    except ProtocolError:
+        return path  # reported as unreadable, with the path tried
+
+
+SHIPPED_SPECS = Path(schema.__file__).resolve().parent / "sweeps"
+
+
+def resolve_spec(arg: str | Path) -> Path:
+    """SPEC as given when it is a file; else the shipped sweep spec of that name (protocols/sweeps/NAME.toml)."""
+    path = Path(arg)
+    if path.is_file() or path.name != str(arg):
+        return path
+    shipped = SHIPPED_SPECS / f"{str(arg).removesuffix('.toml')}.toml"
+    return shipped if shipped.is_file() else path
 
 
 def load_spec(path: str | Path) -> SweepSpec:
