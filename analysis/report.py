@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -96,13 +96,15 @@ def analyze_paths(
     filter_hz: float | None = DEFAULT_FILTER_HZ,
     progress: Callable[[int, int, Path], None] | None = None,
     jobs: int | None = None,
+    executor: Executor | None = None,
 ) -> Analysis:
     """Load and analyse every log under ``paths`` (each file read once, then let go).
 
     Files that fail (not MCAP, no "trial" metadata, undecodable) are skipped with their reason.
     ``figures_dir``: write each trial's figures there. ``progress(done, total, file)`` is called
     after each file. ``jobs``: worker processes (default: one per core, at most 2); files are
-    independent, and the figures (about 1 s a trial) dominate the time.
+    independent, and the figures (about 1 s a trial) dominate the time. ``executor``: run the per-log
+    work there instead (e.g. a Dask cluster's, `valve analyze --scheduler`); the caller owns it.
     """
     files, skipped = find_logs(paths)
     analysis = Analysis([], list(skipped), settled_fraction=settled_fraction, window=window)
@@ -110,6 +112,8 @@ def analyze_paths(
                   hold_s=hold_s, filter_hz=filter_hz)  # fmt: skip
     jobs = _default_jobs() if jobs is None else max(1, jobs)
     pool = ProcessPoolExecutor(max_workers=jobs) if jobs > 1 and len(files) > 1 else None
+    if executor is not None:
+        pool = executor
     try:
         outcomes = pool.map(_analyze_one, files, [params] * len(files)) if pool else (
             _analyze_one(f, params) for f in files
@@ -132,7 +136,7 @@ def analyze_paths(
                 if progress is not None:
                     progress(i, len(stems), Path(analysis.results[i - 1].row["file"]))
     finally:
-        if pool is not None:
+        if pool is not None and pool is not executor:
             pool.shutdown()
     return analysis
 

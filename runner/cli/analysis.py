@@ -8,6 +8,7 @@ the other files are still analysed.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -69,6 +70,9 @@ def analyze(
         "--include-truncated",
         help="Count truncated, aborted and failed trials in the cases and the summary (always in trials.csv).",
     ),
+    scheduler: str | None = typer.Option(
+        None, "--scheduler", metavar="ADDRESS", help="A Dask scheduler (tcp://HOST:PORT): analyse the logs there."
+    ),
 ) -> None:
     """Analyse trial logs: per-trial and per-case statistics, the paper's summary, figures."""
     from analysis import analyze_paths, case_rows, summary_trials, table_one_rows, write_report
@@ -96,7 +100,10 @@ def analyze(
         transient=True,
         disable=not err.is_terminal,
     )
-    with progress:
+    from runner.cli.sweep import cluster_client
+
+    cluster = cluster_client(scheduler, EXIT_BAD_INPUT)  # None without --scheduler
+    with progress, cluster or contextlib.nullcontext():
         task = progress.add_task("analysing logs", total=None)
 
         def advance(done: int, total: int, f: Path) -> None:
@@ -112,6 +119,7 @@ def analyze(
                 figures_dir=(out / "figures") if figures else None,
                 filter_hz=filter_hz if filter_hz > 0 else None,
                 progress=advance,
+                executor=cluster.get_executor() if cluster is not None else None,
             )
             report = write_report(out, analysis, include_truncated=include_truncated, figures=figures)
         except OSError as e:

@@ -97,5 +97,19 @@ def sweep(
                   + (f" and {len(outcome.figures)} figure(s)" if outcome.figures else ""), highlight=False)  # fmt: skip
 
 
+def cluster_client(scheduler: str | None, code: int = EXIT_BAD_INPUT):
+    """A Dask client of `scheduler` (None without one); without the cluster extra, or when the scheduler does not
+    answer, an error line and exit `code` (`valve analyze --scheduler` shares it)."""
+    if not scheduler:
+        return None
+    from runner.studies.sweep.executor import ClusterError, connect
+
+    try:
+        return connect(scheduler)
+    except ClusterError as exc:
+        error(escape(str(exc)))
+        raise typer.Exit(code) from None
+
+
 def register(app: typer.Typer) -> None:
     app.command("sweep")(sweep)

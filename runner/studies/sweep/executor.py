@@ -143,7 +143,7 @@ class DaskExecutor:
         futures = self.client.map(self.fn, list(tasks), key=keys, pure=False, retries=self.retries)
         self._futures = futures
         by_key = {f.key: t for f, t in zip(futures, tasks, strict=True)}
-        for fut in distributed.as_completed(futures):
+        for fut in distributed.as_completed(futures, loop=self.client.loop):
             try:
                 rows = fut.result()
             except Exception as exc:
