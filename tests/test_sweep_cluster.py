@@ -76,8 +76,8 @@ def _die_once(task: BatchTask, marker: str):
 def test_a_lost_worker_s_batch_is_run_again_and_counted_once(spec_path, local, scheduler, tmp_path) -> None:
     marker = tmp_path / "died"
     out = tmp_path / "sweep"
-    outcome = run_sweep(load_spec(spec_path), out, scheduler=scheduler, fn=functools.partial(_die_once,
-                                                                                            marker=str(marker)))  # fmt: skip
+    die_once = functools.partial(_die_once, marker=str(marker))
+    outcome = run_sweep(load_spec(spec_path), out, scheduler=scheduler, fn=die_once)
     assert marker.exists()  # a worker did die in batch 1
     remote = pq.read_table(out / "results.parquet").to_pandas()
     assert remote["condition"].tolist() == list(range(6))  # every condition once
