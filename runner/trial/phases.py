@@ -130,6 +130,17 @@ def plan_joint_targets(protocol: Protocol, trial: Trial, q_seed: np.ndarray) -> 
     return q_pre, q_grasp
 
 
+def checked_joint_targets(protocol: Protocol, trial: Trial, q_seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`plan_joint_targets`, each pose checked PLAN_MARGIN_RAD inside the joint limits (ValueError saying which)."""
+    q_pre, q_grasp = plan_joint_targets(protocol, trial, q_seed)
+    for name, q in (("pre-grasp", q_pre), ("grasp", q_grasp)):
+        try:
+            kin.check_joint_limits(q, margin_rad=PLAN_MARGIN_RAD)
+        except ValueError as exc:
+            raise ValueError(f"{name} pose: {exc}") from None
+    return q_pre, q_grasp
+
+
 class _TrialRun:
     def __init__(self, setup: TrialSetup) -> None:
         self.s = setup
@@ -375,15 +386,9 @@ class _TrialRun:
     def planned_targets(self) -> tuple[np.ndarray, np.ndarray]:
         """IK from where the arm is, checked against the joint limits before anything moves."""
         try:
-            q_pre, q_grasp = plan_joint_targets(self.protocol, self.s.trial, self.s.arm.read_state().q_rad)
-            for name, q in (("pre-grasp", q_pre), ("grasp", q_grasp)):
-                try:
-                    kin.check_joint_limits(q, margin_rad=PLAN_MARGIN_RAD)
-                except ValueError as exc:
-                    raise ValueError(f"{name} pose: {exc}") from None
+            return checked_joint_targets(self.protocol, self.s.trial, self.s.arm.read_state().q_rad)
         except ValueError as exc:
             raise TrialAbort(f"planning: {exc}") from None
-        return q_pre, q_grasp
 
     def confirm(self, text: str) -> None:
         """The operator's grasp check; the arm holds still while the prompt waits."""

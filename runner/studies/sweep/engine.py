@@ -52,8 +52,8 @@ from runner.trial.phases import (
     PLAN_MARGIN_RAD,
     SPEED_MARGIN,
     STOP_FILTER_CUTOFF_HZ,
+    checked_joint_targets,
     grasp_pose,
-    plan_joint_targets,
     sensor_mount,
     valve_transform,
 )
@@ -219,12 +219,7 @@ def _plan(prm: _Params, ends: _Ends) -> tuple[np.ndarray, np.ndarray]:
     for i in np.flatnonzero(~ok):  # the scalar planner says why, in the trial's own words
         p, t = prm.protocols[i], prm.trials[i]
         try:
-            q_p, q_g = plan_joint_targets(p, t, kin.HOME_Q_RAD)
-            for name, q in (("pre-grasp", q_p), ("grasp", q_g)):
-                try:
-                    kin.check_joint_limits(q, margin_rad=PLAN_MARGIN_RAD)
-                except ValueError as exc:
-                    raise ValueError(f"{name} pose: {exc}") from None
+            q_p, q_g = checked_joint_targets(p, t, kin.HOME_Q_RAD)
         except ValueError as exc:
             ends.end(int(i), "aborted", f"planning: {exc}")
         else:  # the batch solver disagrees with the scalar one (not seen): take the scalar's answer

@@ -16,6 +16,8 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from runner.lab.session import _fsync_dir
+
 from .metrics import ROW_METRICS
 from .spec import SweepSpec
 
@@ -69,14 +71,6 @@ def table(rows: list[dict[str, Any]], schema: pa.Schema) -> pa.Table:
     if pa.types.is_string(schema.field("reason").type):
         columns["reason"] = [r or "" for r in columns["reason"]]
     return pa.table(columns, schema=schema)
-
-
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def write_atomic_bytes(path: Path, write) -> None:
