@@ -16,6 +16,9 @@ Figures and targets (`TARGETS`):
 - netft_7khz_lost: records lost by the reader at 7 kHz (runner.bench.netft, when it is there);
 - dryrun_speed_factor: simulated seconds per wall second of `valve run protocols/paper-hardware.toml
   --sim` in a child process (the 18-trial grid, two trial processes, every log written);
+- sweep_speed_factor: simulated correction-phase seconds per wall second of `valve sweep` (the batch engine, a
+  local pool on the cores) over SWEEP_CONDITIONS conditions of the hardware trial, in a child process; and
+  sweep_vs_dryrun_ratio, its ratio to dryrun_speed_factor measured in the same run (bench_sweep);
 - mcap_write_msgs_per_s: the dry run's own messages, written again by `runner.log.writer.TrialLog`;
 - analysis_msgs_per_s: `analysis.load.load_logs` over the dry run's logs, messages per second.
 Peers, each skipped (and said so) when its package is not installed: Pinocchio (`pin`) for the
@@ -52,6 +55,8 @@ TARGETS: dict[str, tuple[str, float]] = {
     "loop_1khz_period_error_p99_frac": ("<=", 0.20),
     "netft_7khz_lost": ("<=", 0.0),
     "dryrun_speed_factor": (">=", 300.0),
+    "sweep_speed_factor": (">=", 5000.0),
+    "sweep_vs_dryrun_ratio": (">=", 30.0),
     "mcap_write_msgs_per_s": (">=", 100_000.0),
     "analysis_msgs_per_s": (">=", 200_000.0),
 }
@@ -70,6 +75,7 @@ REQUIRED_KEYS: tuple[str, ...] = (
     "loop_1khz_default_sched_loaded_period_error_p99_frac",
     "netft_7khz_lost",
     "dryrun_speed_factor", "dryrun_speed_factor_p99", "dryrun_wall_s", "dryrun_sim_s",
+    "sweep_speed_factor", "sweep_vs_dryrun_ratio", "sweep_wall_s", "sweep_sim_s", "sweep_conditions",
     "mcap_write_msgs_per_s", "mcap_write_msgs_per_s_p99",
     "mcap_library_write_msgs_per_s", "mcap_write_speedup_vs_library",
     "mcap_process_caller_msgs_per_s",
@@ -325,6 +331,44 @@ def bench_dryrun(reps: int, work: Path, progress: Progress | None = None) -> tup
         "dryrun_cpu_bound_speed_factor": sim_s / (percentile(cpus, 50.0) / 2.0),
     })  # fmt: skip
     return out, session
+
+
+# The sweep ---------------------------------------------------------------------------------------
+
+SWEEP_CONDITIONS = (40, 25)  # θx0 × θy0 over ±15°: 1000 conditions of the hardware trial (47 s of correction each)
+
+
+def bench_sweep(reps: int, work: Path, dryrun_factor: float, progress: Progress | None = None) -> dict[str, Any]:
+    """`valve sweep` of SWEEP_CONDITIONS hardware-trial conditions in a child process (the batch engine on a local
+    pool of the cores), `reps` times: simulated correction seconds per wall second, and its ratio to the dry run's
+    factor measured in this run (the dry run counts every simulated second of its trials, moves included; the
+    sweep only its correction phases, though it simulates the moves too)."""
+    nx, ny = SWEEP_CONDITIONS
+    spec = work / "sweep-bench.toml"
+    spec.write_text(f'name = "bench"\nprotocol = "{PROTOCOL}"\n[axes]\n'
+                    f"tilt_x0_deg = {{ start = -15.0, stop = 15.0, num = {nx} }}\n"
+                    f"tilt_y0_deg = {{ start = -15.0, stop = 15.0, num = {ny} }}\n", encoding="utf-8")  # fmt: skip
+    factors, walls, sim_s = [], [], 0.0
+    for rep in range(reps):
+        out = work / f"sweep-{rep}"
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-c", "from runner.cli import main; main()", "sweep", str(spec), "--out", str(out)],
+            cwd=ROOT, capture_output=True, text=True, timeout=1800, env=_child_env(),
+        )  # fmt: skip
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            tail = proc.stdout[-2000:] + proc.stderr[-2000:]
+            raise RuntimeError(f"the sweep failed (exit {proc.returncode}): {tail}")
+        sim_s = float(json.loads((out / "sweep.json").read_text(encoding="utf-8"))["simulated_correction_s"])
+        factors.append(sim_s / wall)
+        walls.append(wall)
+        if progress is not None:
+            progress(f"sweep {rep + 1}/{reps}: {sim_s:.0f} s of correction in {wall:.1f} s ({sim_s / wall:.0f}×)")
+    factor = percentile(factors, 50.0)
+    return {"sweep_speed_factor": factor, "sweep_speed_factor_p99": percentile(factors, 1.0),
+            "sweep_wall_s": percentile(walls, 50.0), "sweep_sim_s": sim_s, "sweep_conditions": nx * ny,
+            "sweep_vs_dryrun_ratio": factor / dryrun_factor if dryrun_factor > 0 else math.nan}  # fmt: skip
 
 
 def _child_env() -> dict[str, str]:
@@ -748,6 +792,8 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
         say("dry run of the 18-trial grid (valve run --sim)")
         figures, session = bench_dryrun(1 if quick else 3, work, say)
         out.update(figures)
+        say(f"sweep of {SWEEP_CONDITIONS[0] * SWEEP_CONDITIONS[1]} hardware-trial conditions (valve sweep)")
+        out.update(bench_sweep(1 if quick else 3, work, out["dryrun_speed_factor"], say))
         logs = sorted(session.glob("*.mcap"))
         say("MCAP writing")
         messages = _log_messages(logs[len(logs) // 2])

@@ -25,6 +25,7 @@ _ROWS: tuple[tuple[str, str, str], ...] = (
     ("loop_1khz_default_sched_loaded_period_error", "1 kHz loop, default scheduler, core busy", ".4f"),
     ("loop_1khz_inline_writer_period_error", "1 kHz loop, log in the loop's thread", ".4f"),
     ("dryrun_speed_factor", "dry run (18 trials), simulated s per wall s", ".0f"),
+    ("sweep_speed_factor", "sweep (1000 conditions), simulated correction s per wall s", ".0f"),
     ("mcap_write_msgs_per_s", "MCAP write (TrialLog), msgs/s", ",.0f"),
     ("json_encode_msgs_per_s", "encode JSON (orjson), msgs/s", ",.0f"),
     ("protobuf_encode_msgs_per_s", "encode protobuf, msgs/s", ",.0f"),
