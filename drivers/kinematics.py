@@ -378,6 +378,8 @@ def chain_batch(q: np.ndarray, tool_offset_m) -> tuple[np.ndarray, np.ndarray, n
     """`_chain_scalar` for q of shape (7, N): joint axes (7, 3, N), joint origins (7, 3, N), the tool's
     rotation columns (3, 3, N) (index 0: x, 1: y, 2: z) and its position (3, N). tool_offset_m: float or (N,)."""
     n = q.shape[1]
+    th = q + _THETA0[:, None]
+    cos, sin = np.cos(th), np.sin(th)
     x = np.zeros((3, n))
     y = np.zeros((3, n))
     z = np.zeros((3, n))
@@ -385,17 +387,15 @@ def chain_batch(q: np.ndarray, tool_offset_m) -> tuple[np.ndarray, np.ndarray, n
     p = np.zeros((3, n))
     axes = np.empty((7, 3, n))
     origins = np.empty((7, 3, n))
-    for i, (th0, d) in enumerate(_DH_HALF_PI_ROWS):  # α = π/2
+    for i, d in enumerate(_D_L[:6]):  # α = π/2
         axes[i] = z
         origins[i] = p
-        th = q[i] + th0
-        c, s = np.cos(th), np.sin(th)
+        c, s = cos[i], sin[i]
         p = p + d * z
         x, y, z = c * x + s * y, z, s * x - c * y  # x' = c·x + s·y, y' = z, z' = s·x − c·y
     axes[6] = z
     origins[6] = p
-    th = q[6] + _THETA0_L[6]
-    c, s = np.cos(th), np.sin(th)
+    c, s = cos[6], sin[6]
     p = p + _D_L[6] * z
     x, y, z = c * x + s * y, s * x - c * y, -z  # α = π
     return axes, origins, np.stack([x, y, z]), p + tool_offset_m * z

@@ -187,9 +187,10 @@ def _frame_batch(n1: np.ndarray, n2: np.ndarray) -> tuple[np.ndarray, ...]:
     return ((1.0 + n2 * n2) / r1s, -n1 * n2 / r1s, -n1 / r1s, zero, 1.0 / r1, -n2 / r1, n1 / s, n2 / s, 1.0 / s)
 
 
-def gripper_torque_batch(theta, n1, n2, k, r_g, r_v, px, py, pz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`_gripper_torque_scalars` (eq. 13, unchecked) on arrays: τ_G in {V} as three (N,) arrays."""
-    xg0, xg1, xg2, yg0, yg1, yg2, _, _, _ = _frame_batch(n1, n2)
+def gripper_torque_batch(theta, n1, n2, k, r_g, r_v, px, py, pz, *, frame=None) -> tuple[np.ndarray, ...]:
+    """`_gripper_torque_scalars` (eq. 13, unchecked) on arrays: τ_G in {V} as three (N,) arrays. `frame`:
+    `_frame_batch(n1, n2)` when the caller has it already."""
+    xg0, xg1, xg2, yg0, yg1, yg2, _, _, _ = _frame_batch(n1, n2) if frame is None else frame
     c, s = np.cos(theta), np.sin(theta)
     g0, g1, g2 = r_g * (c * xg0 + s * yg0), r_g * (c * xg1 + s * yg1), r_g * (c * xg2 + s * yg2)
     a = np.arctan2(g1, g0)  # α*, eq. 10
@@ -204,10 +205,11 @@ def gripper_torque_batch(theta, n1, n2, k, r_g, r_v, px, py, pz) -> tuple[np.nda
     return t0, t1, t2
 
 
-def spin_angle_batch(x0, x1, x2, z0, z1, z2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`_spin_angle_scalars` on arrays: (n1, n2, θ) from R's x and z columns. The caller checks z2 > 0
-    (where it is not, the values are not meaningful)."""
+def spin_angle_batch(x0, x1, x2, z0, z1, z2, *, with_frame: bool = False):
+    """`_spin_angle_scalars` on arrays: (n1, n2, θ) from R's x and z columns (and the frame of eq. 2 at n, with
+    `with_frame`). The caller checks z2 > 0 (where it is not, the values are not meaningful)."""
     n1, n2 = z0 / z2, z1 / z2
-    xg0, xg1, xg2, yg0, yg1, yg2, _, _, _ = _frame_batch(n1, n2)
+    frame = _frame_batch(n1, n2)
+    xg0, xg1, xg2, yg0, yg1, yg2, _, _, _ = frame
     theta = np.arctan2(x0 * yg0 + x1 * yg1 + x2 * yg2, x0 * xg0 + x1 * xg1 + x2 * xg2)
-    return n1, n2, theta
+    return (n1, n2, theta, frame) if with_frame else (n1, n2, theta)

@@ -320,14 +320,12 @@ class SimWrenchSensor:
 
 
 def tool_in_valve_batch(cols: np.ndarray, p: np.ndarray, t_valve_rows: np.ndarray) -> tuple[np.ndarray, ...]:
-    """T_G^V's x and z columns and the tool point, in {V}, for N tool poses (cols (3, 3, N), p (3, N)) and valve
-    poses (3, 4, N): `ValveWorld._wrench_scalars`'s R_Vᵀ R_G and R_Vᵀ (p − o_V), the same sums."""
-    r = t_valve_rows
-    x, z = cols[0], cols[2]
-    d = (p[0] - r[0, 3], p[1] - r[1, 3], p[2] - r[2, 3])
-    p_v = np.stack([r[0, i] * d[0] + r[1, i] * d[1] + r[2, i] * d[2] for i in range(3)])
-    gx = [r[0, i] * x[0] + r[1, i] * x[1] + r[2, i] * x[2] for i in range(3)]
-    gz = [r[0, i] * z[0] + r[1, i] * z[1] + r[2, i] * z[2] for i in range(3)]
+    """T_G^V's x and z columns (3, N) and the tool point (3, N), in {V}, for N tool poses (cols (3, 3, N), p (3, N))
+    and valve poses (3, 4, N): `ValveWorld._wrench_scalars`'s R_Vᵀ R_G and R_Vᵀ (p − o_V), summed in its order."""
+    r3 = t_valve_rows[:, :3]  # r[k, i]
+    gx = (r3 * cols[0][:, None]).sum(axis=0)
+    gz = (r3 * cols[2][:, None]).sum(axis=0)
+    p_v = (r3 * (p - t_valve_rows[:, 3])[:, None]).sum(axis=0)
     return gx, gz, p_v
 
 
@@ -340,16 +338,17 @@ def contact_batch(cols, p, t_valve_rows, grasp_in_valve, contact: dict[str, np.n
     g = grasp_in_valve
     on = (np.sqrt(g[0] ** 2 + g[1] ** 2 + g[2] ** 2) <= contact["capture_radius_m"]) & (gz[2] > 0.0)
     z2 = np.where(on, gz[2], 1.0)
-    n1, n2, theta = spin_angle_batch(gx[0], gx[1], gx[2], gz[0], gz[1], z2)
+    n1, n2, theta, frame = spin_angle_batch(gx[0], gx[1], gx[2], gz[0], gz[1], z2, with_frame=True)
     k = contact["k_n_per_m"]
-    tau = np.stack(gripper_torque_batch(theta, n1, n2, k, contact["r_g_m"], contact["r_v_m"], *p_g))  # eq. 13
+    tau = np.stack(gripper_torque_batch(theta, n1, n2, k, contact["r_g_m"], contact["r_v_m"], *p_g,
+                                        frame=frame))  # eq. 13  # fmt: skip
     k2 = 2.0 * k
     force = np.stack([k2 * p_g[0], k2 * p_g[1], k2 * p_g[2]])  # f⁺ + f⁻ (eqs. 11–12)
     force = np.where(on, force, 0.0)
     tau = np.where(on, tau, 0.0)
     r = t_valve_rows
     t0, t1, t2 = tau
-    on_arm = np.stack([r[i, 0] * -t0 + r[i, 1] * -t1 + r[i, 2] * -t2 for i in range(3)])
+    on_arm = r[:, 0] * -t0 + r[:, 1] * -t1 + r[:, 2] * -t2
     return force, tau, on_arm, on, (n1, n2)
 
 

@@ -522,13 +522,11 @@ class StepGeometryBatch:
         self.jac = kin.jacobian_batch(axes, origins, p)
         r = t_valve_rows  # (3, 4, N) or (3, 4, 1): T_V^R's top rows
         gv = np.empty((3, 4, q_rad.shape[1]))
-        for j in range(3):  # R_Vᵀ R_G, column by column: g_ij = Σ_k r_ki c_jk (the scalar sums' order)
-            c = cols[j]
-            for i in range(3):
-                gv[i, j] = r[0, i] * c[0] + r[1, i] * c[1] + r[2, i] * c[2]
-        dx, dy, dz = p[0] - r[0, 3], p[1] - r[1, 3], p[2] - r[2, 3]
-        for i in range(3):
-            gv[i, 3] = r[0, i] * dx + r[1, i] * dy + r[2, i] * dz
+        r3 = r[:, :3, None] if r.ndim == 2 else r[:, :3]  # r[k, i] (·, N)
+        for j in range(3):  # R_Vᵀ R_G, column by column: g_ij = Σ_k r_ki c_jk, summed over k in order
+            gv[:, j] = (r3 * cols[j][:, None]).sum(axis=0)
+        d = p - r[:, 3]
+        gv[:, 3] = (r3 * d[:, None]).sum(axis=0)
         self.gv = gv
         g22 = gv[2, 2]
         self.facing = g22 > 1e-9
@@ -543,8 +541,7 @@ def haptic_step_from_geometry_batch(geo: StepGeometryBatch, t0, t1, t_valve_rows
     zero = np.zeros_like(n1)
     w0, w1, w2 = omega_in_valve_batch(n1, n2, t0, t1, zero, beta)  # eqs. 14–18
     r = t_valve_rows
-    omega_r = np.stack([r[0, 0] * w0 + r[0, 1] * w1 + r[0, 2] * w2, r[1, 0] * w0 + r[1, 1] * w1 + r[1, 2] * w2,
-                        r[2, 0] * w0 + r[2, 1] * w1 + r[2, 2] * w2])  # eq. 19  # fmt: skip
+    omega_r = r[:, 0] * w0 + r[:, 1] * w1 + r[:, 2] * w2  # eq. 19: R_V Ω^∨, (3, N)
     qd = kin.joint_velocities_batch(geo.jac, omega_r, spin_rate, solver)  # eq. 20
     nd1, nd2 = n_dot_batch(n1, n2, t0, t1, zero, beta)
     return omega_r, qd, 0.5 * (n1 * n1 + n2 * n2), n1 * nd1 + n2 * nd2
