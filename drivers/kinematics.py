@@ -625,16 +625,16 @@ def _solve_permuted(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarra
     aug = np.empty((m, m + 1, n))
     aug[:, :m] = a
     aug[:, m] = b
-    scale = np.abs(a).max(axis=1)  # (m, N)
-    weak = np.zeros(n, dtype=bool)
-    for k in range(m):
-        pivot = aug[k, k]
-        weak |= ~(np.abs(pivot) > 1e-3 * scale[k])
-        if k + 1 < m:
-            aug[k + 1 :, k:] -= (aug[k + 1 :, k] / np.where(weak, 1.0, pivot))[:, None] * aug[k, k:][None]
-    x = np.empty((m, n))
     with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(m - 1):
+            aug[k + 1 :, k:] -= (aug[k + 1 :, k] / aug[k, k])[:, None] * aug[k, k:][None]
+        diag = np.abs(aug[_DIAG6[:m], _DIAG6[:m]])  # the pivots (m, N)
+        weak = ~(diag > 1e-3 * np.abs(a).max(axis=1)).all(axis=0)
+        x = np.empty((m, n))
         x[m - 1] = aug[m - 1, m] / aug[m - 1, m - 1]
         for k in range(m - 2, -1, -1):
             x[k] = (aug[k, m] - (aug[k, k + 1 : m] * x[k + 1 :]).sum(axis=0)) / aug[k, k]
     return x, weak
+
+
+_DIAG6 = np.arange(6)

@@ -98,9 +98,8 @@ def outcome_of(status: str, reason: str, converged: bool) -> str:
     return CONVERGED if converged else NOT_CONVERGED
 
 
-def _row(protocol: Protocol, status: str, reason: str, trace: dict[str, np.ndarray]) -> dict:
-    m = condition_metrics(protocol, *(trace[f] for f in ("t_s", "tau_radius_filtered_nm", "n1", "n2", "theta_rad",
-                                                         "tau_x_nm", "tau_y_nm", "correction_rate_rad_s")))
+def _row(protocol: Protocol, status: str, reason: str, t_s, radius, n_norm, theta, peak_tau, peak_rate) -> dict:
+    m = condition_metrics(protocol, t_s, radius, n_norm, theta, peak_tau, peak_rate)
     outcome = outcome_of(status, reason, math.isfinite(m["convergence_time_s"]))
     if outcome != CONVERGED:
         m["convergence_time_s"] = math.nan
@@ -128,7 +127,11 @@ def run_trials(items: Sequence[tuple[Protocol, Trial]], *, log_dir: Path | None 
             log = load_log(Path(result.path), topics=(record.CONTROLLER_STATE, record.EVENTS))
             state, _ = correction_phase(log.frame(record.CONTROLLER_STATE), log.frame(record.EVENTS))
             trace = {f: state[f].to_numpy(dtype=float) if f in state.columns else np.zeros(0) for f in TRACE_FIELDS}
-            rows.append(_row(protocol, result.status, result.reason, trace))
+            empty = len(trace["t_s"]) == 0
+            peaks = (math.nan, math.nan) if empty else (np.max(np.hypot(trace["tau_x_nm"], trace["tau_y_nm"])),
+                                                        np.max(trace["correction_rate_rad_s"]))  # fmt: skip
+            rows.append(_row(protocol, result.status, result.reason, trace["t_s"], trace["tau_radius_filtered_nm"],
+                             np.hypot(trace["n1"], trace["n2"]), trace["theta_rad"], *peaks))  # fmt: skip
             traces.append(trace)
     return BatchOutput(rows, traces)
 
@@ -356,9 +359,12 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
     theta_u = np.full(n, np.nan)
     first_logged = np.full(n, -1, dtype=np.int64)
     last_logged = np.full(n, -1, dtype=np.int64)
-    fields = TRACE_FIELDS if record else ("t_s", "theta_rad", "n1", "n2", "tau_x_nm", "tau_y_nm",
-                                          "tau_radius_filtered_nm", "correction_rate_rad_s")  # fmt: skip
+    # What the rows need, per tick (the peaks are kept as they go, the times are the ticks'); `record`: every
+    # field of the log's /controller/state, for comparisons
+    fields = (*TRACE_FIELDS, "n_norm") if record else ("theta_rad", "tau_radius_filtered_nm", "n_norm")
     trace = {f: np.full((steps, n), np.nan) for f in fields}
+    peak_tau = np.full(n, -np.inf)
+    peak_rate = np.full(n, -np.inf)
     buf = np.empty((0, 6, n))
     buf_at = 0
     monitors: dict[int, SafetyMonitor] = {}
@@ -410,7 +416,8 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
             tx, ty = torque[0], torque[1]
             fxy = lowpass(np.stack([tx, ty]), cor)
             radius = np.hypot(fxy[0], fxy[1])
-            beta = adm.beta(np.hypot(tx, ty), radius, cor)
+            tau_xy = np.hypot(tx, ty)
+            beta = adm.beta(tau_xy, radius, cor)
             geo = StepGeometryBatch(q_meas, rows_v, prm.tool)
             if not geo.facing.all():
                 for i in np.flatnonzero(cor & ~geo.facing):
@@ -455,11 +462,14 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
             theta_u = theta_u + _remainder_2pi(theta - theta_u)
             if any_first:
                 theta_u = np.where(first, theta, theta_u)
+            rate = beta * rpb
             values = {"t_s": t_s, "theta_rad": theta_u, "n1": geo.n1, "n2": geo.n2, "tau_x_nm": tx, "tau_y_nm": ty,
                       "beta": beta, "V": v_lyap, "V_dot": v_dot, "tau_radius_filtered_nm": radius,
-                      "correction_rate_rad_s": beta * rpb}  # fmt: skip
+                      "correction_rate_rad_s": rate, "n_norm": np.hypot(geo.n1, geo.n2)}  # fmt: skip
             for f in fields:
                 trace[f][s] = values[f] if cfull else np.where(ok, values[f], np.nan)
+            peak_tau = _pick(ok, cfull, np.maximum(peak_tau, tau_xy), peak_tau)
+            peak_rate = _pick(ok, cfull, np.maximum(peak_rate, rate), peak_rate)
             if any_first:
                 first_logged = np.where(ok & (first_logged < 0), s, first_logged)
             last_logged = _pick(ok, cfull, np.full(n, s), last_logged)
@@ -485,8 +495,11 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
         a, b = first_logged[i], last_logged[i]
         sel = slice(a, b + 1) if a >= 0 else slice(0, 0)
         tr = {f: trace[f][sel, i] for f in fields}
+        t_i = ((first_tick[i] + np.arange(a, b + 1)) * prm.period_ns[i]) * 1e-9 if a >= 0 else np.zeros(0)
         status = ends.status[i] or "failed"
-        rows.append(_row(prm.protocols[i], status, ends.reason[i], tr))
+        peaks = (peak_tau[i], peak_rate[i]) if a >= 0 else (math.nan, math.nan)
+        rows.append(_row(prm.protocols[i], status, ends.reason[i], t_i, tr["tau_radius_filtered_nm"], tr["n_norm"],
+                         tr["theta_rad"], *peaks))  # fmt: skip
         if record:
             traces.append(tr)
     return BatchOutput(rows, traces if record else None)

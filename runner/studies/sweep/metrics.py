@@ -22,11 +22,12 @@ ROW_METRICS = ("convergence_time_s", "end_n", "end_tilt_deg", "peak_torque_xy_nm
 
 
 def condition_metrics(
-    protocol: Protocol, t_s: np.ndarray, radius_filtered_nm: np.ndarray, n1: np.ndarray, n2: np.ndarray,
-    theta_rad: np.ndarray, tau_x_nm: np.ndarray, tau_y_nm: np.ndarray, correction_rate_rad_s: np.ndarray,
+    protocol: Protocol, t_s: np.ndarray, radius_filtered_nm: np.ndarray, n_norm: np.ndarray, theta_rad: np.ndarray,
+    peak_torque_xy_nm: float, peak_correction_rate_rad_s: float,
 ) -> dict[str, float]:  # fmt: skip
-    """The metrics of one correction phase (its controller-state samples, in order). Times are from the
-    phase's first sample. NaN everywhere for an empty phase."""
+    """The metrics of one correction phase from its controller-state samples, in order (t_s, the filtered
+    ‖τ_xy‖, ‖n‖, the unwrapped θ) and its peaks (of ‖(τx, τy)‖ = np.hypot, and of β‖τ × z_G‖). Times are from
+    the phase's first sample. NaN everywhere for an empty phase."""
     out = dict.fromkeys(ROW_METRICS, math.nan)
     out["correction_s"] = 0.0
     t = np.asarray(t_s, dtype=float)
@@ -34,13 +35,13 @@ def condition_metrics(
         return out
     t_rel = t - t[0]
     rule = convergence_rule(protocol)
-    out["convergence_time_s"] = convergence_time(t_rel, np.asarray(radius_filtered_nm, dtype=float), rule.threshold_nm,
-                                                 rule.hold_s)  # fmt: skip
-    n_norm = np.hypot(n1, n2)
+    radius = np.asarray(radius_filtered_nm, dtype=float)
+    out["convergence_time_s"] = convergence_time(t_rel, radius, rule.threshold_nm, rule.hold_s)
+    n_norm = np.asarray(n_norm, dtype=float)
     rev, _ = last_revolution(np.asarray(theta_rad, dtype=float))
     out["end_n"] = float(np.median(n_norm[rev]))
     out["end_tilt_deg"] = float(np.median(np.degrees(np.arctan(n_norm[rev]))))  # ∠(z_G, z_V) = atan ‖n‖
-    out["peak_torque_xy_nm"] = float(np.max(np.hypot(tau_x_nm, tau_y_nm)))
-    out["peak_correction_rate_deg_s"] = math.degrees(float(np.max(correction_rate_rad_s)))
+    out["peak_torque_xy_nm"] = float(peak_torque_xy_nm)
+    out["peak_correction_rate_deg_s"] = math.degrees(float(peak_correction_rate_rad_s))
     out["correction_s"] = float(t_rel[-1])
     return out

@@ -5,7 +5,7 @@
     design = "grid"                       # grid | sobol | lhs | random
     samples = 0                           # conditions of sobol / lhs / random
     seed = 0                              # the sampled designs' generator, and the conditions' noise seeds
-    batch_size = 256                      # conditions per batch (parts/part-NNNNN.parquet)
+    batch_size = 512                      # conditions per batch (parts/part-NNNNN.parquet)
     [axes]
     tilt_x0_deg = { start = -20.0, stop = 20.0, num = 41 }   # grid: an inclusive linspace
     "controller.beta" = [0.1, 0.18, 0.3]                     # any design: explicit values
@@ -36,7 +36,7 @@ DESIGNS = ("grid", "sobol", "lhs", "random")
 CASE_AXES = ("tilt_x0_deg", "tilt_y0_deg")
 VALVE_AXIS = "valve_position"
 SPEC_KEYS = ("name", "description", "protocol", "design", "samples", "seed", "batch_size", "axes")
-DEFAULT_BATCH_SIZE = 256
+DEFAULT_BATCH_SIZE = 512  # large enough that numpy's per-call cost is spread thin (docs/performance.md)
 MAX_TILT_DEG = 45.0  # the protocol's own limit on an initial misalignment
 _SWEEPABLE_TABLES = {"controller": schema.ControllerConfig, "arm": schema.ArmConfig, "safety": schema.SafetyConfig,
                      "sensor": schema.SensorMount, "sim": schema.SimConfig}  # fmt: skip
