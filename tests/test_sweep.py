@@ -65,6 +65,8 @@ def _spec(tmp_path: Path, body: str, *, name: str = "t", protocol: Path | None =
         ('[axes]\n"controller.admittance" = ["constant", "adaptive"]', '= "adaptive": must be one of'),
         ('[axes]\n"controller.beta" = [0.1, 3.0]\n"controller.admittance" = ["rate-limited"]',
          "condition 1 (controller.beta = 3.0, controller.admittance = 'rate-limited'): the protocol refuses it"),
+        ('[axes]\n"sim.sensor_rate_hz" = [0.0, 500.0]',
+         "condition 1 (sim.sensor_rate_hz = 500.0): sim.sensor_rate_hz = 500: the batch engine draws one"),
     ],
 )
 def test_bad_specs_are_refused_naming_the_file_the_axis_and_the_value(tmp_path, body, expected) -> None:

@@ -8,6 +8,7 @@ docs/sweep.md has the spec format, the engines, the files and the cluster setup.
 from __future__ import annotations
 
 import math
+import signal
 from pathlib import Path
 
 import typer
@@ -69,6 +70,7 @@ def sweep(
     def batch_done(batch: int, done: int, total: int) -> None:
         progress.update(task, completed=done)
 
+    previous = signal.signal(signal.SIGTERM, _terminate)  # a SIGTERM stops as Ctrl-C does: workers too
     try:
         with progress:
             outcome = run_sweep(spec, out, engine_name=engine, workers=workers, scheduler=scheduler, resume=resume,
@@ -83,6 +85,8 @@ def sweep(
         error(f"interrupted: the finished batches are in {escape(str(out / 'parts'))}; continue with "
               f"`valve sweep {escape(str(spec_path))} --out {escape(str(out))} --resume`")  # fmt: skip
         raise typer.Exit(EXIT_INCOMPLETE) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     table = Table(title=f"Sweep {escape(spec.name)}", show_lines=False)
     table.add_column("outcome")
     table.add_column("conditions", justify="right")
@@ -95,6 +99,10 @@ def sweep(
                   f"({rate:.0f}× real time)", highlight=False)  # fmt: skip
     console.print(f"wrote {escape(str(out / 'results.parquet'))}, sweep.json, summary.md"
                   + (f" and {len(outcome.figures)} figure(s)" if outcome.figures else ""), highlight=False)  # fmt: skip
+
+
+def _terminate(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def cluster_client(scheduler: str | None, code: int = EXIT_BAD_INPUT):

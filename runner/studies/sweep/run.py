@@ -23,7 +23,7 @@ from runner import __version__
 
 from . import design, engine, results
 from .executor import BatchTask, make_executor, run_task
-from .spec import SweepSpec
+from .spec import SpecError, SweepSpec
 
 ENGINES = ("batch", "trial")
 
@@ -60,7 +60,11 @@ def check(spec: SweepSpec, engine_name: str) -> int:
             p = design.make_condition(spec, i, v).protocol
             if id(p) not in seen:
                 seen.add(id(p))
-                engine.check_batchable(p)
+                try:
+                    engine.check_batchable(p)
+                except engine.EngineError as exc:
+                    shown = ", ".join(f"{k} = {x!r}" for k, x in v.items())
+                    raise SpecError(spec.source, f"condition {i} ({shown})", str(exc)) from None
     return n
 
 
