@@ -285,3 +285,23 @@ def test_the_trial_engine_through_the_cli_agrees_with_the_batch_rows(small, tmp_
     assert np.allclose(a["end_n"], b["end_n"], rtol=1e-9) and np.allclose(
         a["convergence_time_s"], b["convergence_time_s"], equal_nan=True)
     assert len(list((out / "logs").glob("*.mcap"))) == 12
+
+
+def test_ctrl_c_keeps_the_finished_batches_and_says_how_to_resume(small, tmp_path) -> None:
+    spec_path, whole, _ = small
+    out = tmp_path / "interrupted"
+    cmd = [sys.executable, "-c", "from runner.cli import main; main()", "sweep", str(spec_path), "--out", str(out),
+           "--workers", "2"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 300
+    while not (out / "parts").exists() or not list((out / "parts").glob("part-*.parquet")):
+        assert proc.poll() is None and time.monotonic() < deadline, "the sweep ended before it could be interrupted"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    output, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 1, output
+    assert "--resume" in output and "Traceback" not in output
+    assert results.read_sweep_json(out)["status"] == "interrupted"
+    result = RUNNER.invoke(app, ["sweep", str(spec_path), "--out", str(out), "--resume", "--workers", "2"])
+    assert result.exit_code == 0, result.output
+    assert _table(whole).equals(_table(out))
