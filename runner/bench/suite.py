@@ -348,15 +348,18 @@ def bench_sweep(reps: int, work: Path, dryrun_factor: float, progress: Progress 
     spec.write_text(f'name = "bench"\nprotocol = "{PROTOCOL}"\n[axes]\n'
                     f"tilt_x0_deg = {{ start = -15.0, stop = 15.0, num = {nx} }}\n"
                     f"tilt_y0_deg = {{ start = -15.0, stop = 15.0, num = {ny} }}\n", encoding="utf-8")  # fmt: skip
-    factors, walls, sim_s = [], [], 0.0
+    factors, walls, cpus, sim_s = [], [], [], 0.0
     for rep in range(reps):
         out = work / f"sweep-{rep}"
+        usage0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         proc = subprocess.run(
             [sys.executable, "-c", "from runner.cli import main; main()", "sweep", str(spec), "--out", str(out)],
             cwd=ROOT, capture_output=True, text=True, timeout=1800, env=_child_env(),
         )  # fmt: skip
         wall = time.perf_counter() - t0
+        usage1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append((usage1.ru_utime + usage1.ru_stime) - (usage0.ru_utime + usage0.ru_stime))
         if proc.returncode != 0:
             tail = proc.stdout[-2000:] + proc.stderr[-2000:]
             raise RuntimeError(f"the sweep failed (exit {proc.returncode}): {tail}")
@@ -368,7 +371,11 @@ def bench_sweep(reps: int, work: Path, dryrun_factor: float, progress: Progress 
     factor = percentile(factors, 50.0)
     return {"sweep_speed_factor": factor, "sweep_speed_factor_p99": percentile(factors, 1.0),
             "sweep_wall_s": percentile(walls, 50.0), "sweep_sim_s": sim_s, "sweep_conditions": nx * ny,
-            "sweep_vs_dryrun_ratio": factor / dryrun_factor if dryrun_factor > 0 else math.nan}  # fmt: skip
+            "sweep_vs_dryrun_ratio": factor / dryrun_factor if dryrun_factor > 0 else math.nan,
+            # what two fully busy cores would give for the CPU it took (as dryrun_cpu_bound_speed_factor): on a
+            # shared machine, the ratio of the two says more than the wall-clock one
+            "sweep_cpu_s": percentile(cpus, 50.0),
+            "sweep_cpu_bound_speed_factor": sim_s / (percentile(cpus, 50.0) / 2.0)}  # fmt: skip
 
 
 def _child_env() -> dict[str, str]:
@@ -794,6 +801,8 @@ def run_bench(*, quick: bool = False, progress: Progress | None = None, work_dir
         out.update(figures)
         say(f"sweep of {SWEEP_CONDITIONS[0] * SWEEP_CONDITIONS[1]} hardware-trial conditions (valve sweep)")
         out.update(bench_sweep(1 if quick else 3, work, out["dryrun_speed_factor"], say))
+        cpu_bound = out["sweep_cpu_bound_speed_factor"], out["dryrun_cpu_bound_speed_factor"]
+        out["sweep_cpu_bound_vs_dryrun_ratio"] = cpu_bound[0] / cpu_bound[1]
         logs = sorted(session.glob("*.mcap"))
         say("MCAP writing")
         messages = _log_messages(logs[len(logs) // 2])
