@@ -344,8 +344,9 @@ def contact_batch(cols, p, t_valve_rows, grasp_in_valve, contact: dict[str, np.n
                                         frame=frame))  # eq. 13  # fmt: skip
     k2 = 2.0 * k
     force = np.stack([k2 * p_g[0], k2 * p_g[1], k2 * p_g[2]])  # f⁺ + f⁻ (eqs. 11–12)
-    force = np.where(on, force, 0.0)
-    tau = np.where(on, tau, 0.0)
+    if not on.all():  # the fingers missed: no wrench
+        force = np.where(on, force, 0.0)
+        tau = np.where(on, tau, 0.0)
     r = t_valve_rows
     t0, t1, t2 = tau
     on_arm = r[:, 0] * -t0 + r[:, 1] * -t1 + r[:, 2] * -t2

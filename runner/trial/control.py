@@ -566,9 +566,14 @@ class AdmittanceBatch:
         self.max_rate_rad_s = np.asarray(max_rate_rad_s, dtype=float)
         self.tau_ref_nm = np.zeros_like(self.beta0)
         self.rate_ref_rad_s = np.zeros_like(self.beta0)
+        self._any_adaptive = bool(self.rate_limited.any())
 
     def beta(self, tau_xy_nm: np.ndarray, tau_xy_filtered_nm: np.ndarray, active: np.ndarray) -> np.ndarray:
         """β for this tick; `active` (N,) says which conditions take a step now (only their state moves)."""
+        if not self._any_adaptive:  # every condition constant: β0 and the rate clamp
+            with np.errstate(divide="ignore", invalid="ignore"):
+                clamp = tau_xy_nm * self.beta0 > self.max_rate_rad_s
+                return np.where(clamp, self.max_rate_rad_s / tau_xy_nm, self.beta0)
         rl = self.rate_limited & active
         self.tau_ref_nm = np.where(rl, np.maximum(self.tau_ref_nm, tau_xy_filtered_nm), self.tau_ref_nm)
         scale = np.maximum(tau_xy_filtered_nm, tau_xy_nm)
@@ -580,6 +585,10 @@ class AdmittanceBatch:
 
     def limit(self, beta: np.ndarray, rate_per_beta: np.ndarray, active: np.ndarray) -> np.ndarray:
         """β after the exact rate bounds (`limit` of the two policies)."""
+        if not self._any_adaptive:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                clamp = rate_per_beta * beta > self.max_rate_rad_s
+                return np.where(clamp, self.max_rate_rad_s / rate_per_beta, beta)
         rl = self.rate_limited & active
         self.rate_ref_rad_s = np.where(rl, np.maximum(self.rate_ref_rad_s, self.beta0 * rate_per_beta),
                                        self.rate_ref_rad_s)  # fmt: skip

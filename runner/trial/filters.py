@@ -94,12 +94,14 @@ class LowPassBatch:
             self._prime(values, prime)
         x = values
         st = self._state
+        full = bool(active.all())
         for k in range(self._sos.shape[0]):
             b0, b1, b2, _a0, a1, a2 = self._sos[k]
             z0, z1 = st[k, 0], st[k, 1]
             y = b0 * x + z0  # direct form II transposed
-            st[k, 0] = np.where(active, b1 * x - a1 * y + z1, z0)
-            st[k, 1] = np.where(active, b2 * x - a2 * y, z1)
+            new0, new1 = b1 * x - a1 * y + z1, b2 * x - a2 * y
+            st[k, 0] = new0 if full else np.where(active, new0, z0)
+            st[k, 1] = new1 if full else np.where(active, new1, z1)
             x = y
         return x
 

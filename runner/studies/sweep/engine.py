@@ -371,6 +371,8 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
     cos_limit = np.cos(np.radians(prm.max_correction_deg))
     zeros = np.zeros(n)
     stop_enabled = prm.stop_radius > 0.0
+    any_velocity = not prm.position_mode.all()
+    nobody = np.zeros(n, dtype=bool)
     for s in range(steps):
         if not alive.any():
             break
@@ -442,7 +444,8 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
             fast = cor & ~(speed <= prm.max_joint_speed)
             q_next = q_cmd + qd * prm.dt
             beyond = cor & (kin.joint_limit_violations_batch(q_next, margin_rad=PLAN_MARGIN_RAD) >= 0)
-            over_cap = cor & ~prm.position_mode & (np.abs(qd) > prm.arm_cap + 1e-12).any(axis=0)
+            over_cap = (cor & ~prm.position_mode & (np.abs(qd) > prm.arm_cap + 1e-12).any(axis=0) if any_velocity
+                        else nobody)  # velocity mode: SimArm refuses a speed past its cap  # fmt: skip
             trips = np.zeros(n, dtype=bool)
             if (suspect | fast | beyond | over_cap).any():
                 for i in np.flatnonzero(suspect | fast | beyond | over_cap).tolist():
