@@ -28,6 +28,7 @@ from runner.cli import (  # noqa: E402
     analysis,
     bench,
     netft,
+    replay,
     robot,
     run,
     session,
@@ -39,6 +40,7 @@ run.register(app)
 session.register(app)
 analysis.register(app)
 bench.register(app)
+replay.register(app)
 
 
 @app.command()

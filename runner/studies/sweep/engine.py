@@ -257,7 +257,7 @@ def _moves(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, q_pre, q_grasp):
     goals = (q_pre, q_grasp)
     goal = q_pre.copy()
     limit = prm.move_cap * SPEED_MARGIN
-    timeout = 3.0 * np.abs(goal - q_t).max(axis=0) / limit + 3.0
+    timeout = np.full(n, np.inf)
     start_t = np.full(n, np.nan)
     end_tick = np.zeros(n, dtype=np.int64)
     trip_tick = np.full(n, np.iinfo(np.int64).max)
@@ -270,8 +270,10 @@ def _moves(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, q_pre, q_grasp):
         moved = advance_batch(q_t, dt, goal=q_cmd, qd_cmd=qd_cmd, cap_rad_s=prm.arm_cap,
                               position_mode=prm.position_mode & has_goal)  # fmt: skip
         q_t = np.where(act, moved, q_t)
-        start_t = np.where(act & np.isnan(start_t), t_s, start_t)
         err = goal - q_t
+        first = act & np.isnan(start_t)  # a move's first tick: its timeout from this measurement, as the trial's
+        start_t = np.where(first, t_s, start_t)
+        timeout = np.where(first, 3.0 * np.abs(err).max(axis=0) / limit + 3.0, timeout)
         conv = np.abs(err).max(axis=0) < MOVE_TOLERANCE_RAD
         late = act & ~conv & (t_s - start_t > timeout)
         for i in np.flatnonzero(late):
@@ -291,9 +293,8 @@ def _moves(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, q_pre, q_grasp):
         finished = act & conv
         for i in np.flatnonzero(finished):
             phase[i] += 1
-            if phase[i] == 1:  # descend: its distance from where the arm is now
+            if phase[i] == 1:  # descend, from the next tick
                 goal[:, i] = goals[1][:, i]
-                timeout[i] = 3.0 * float(np.max(np.abs(goal[:, i] - q_t[:, i]))) / limit[i] + 3.0
                 start_t[i] = np.nan
             else:
                 end_tick[i] = g
