@@ -27,6 +27,7 @@ from runner.cli import (  # noqa: E402
     admittance,
     analysis,
     bench,
+    live,
     netft,
     replay,
     robot,
@@ -56,6 +57,7 @@ netft.register(app)
 sim.register(app)
 admittance.register(app)
 sweep.register(app)
+live.register(app)
 
 
 def main() -> None:
