@@ -377,3 +377,275 @@ def inverse_kinematics(
         f"IK did not converge: position error {np.linalg.norm(err[:3]) * 1000:.1f} mm, "
         f"orientation error {math.degrees(np.linalg.norm(err[3:])):.2f}° (target out of reach?)"
     )
+
+
+# -- batched twins: N configurations as arrays, the batch on the last axis ------------------------
+# The same operations as the scalar functions above, in the same order, on (…, N) arrays (each
+# component of a vector a contiguous row of N values): the sweep engine advances N conditions in
+# lockstep with them. tests/test_kinematics.py holds each against its scalar original.
+
+
+def chain_batch(q: np.ndarray, tool_offset_m) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`_chain_scalar` for q of shape (7, N): joint axes (7, 3, N), joint origins (7, 3, N), the tool's
+    rotation columns (3, 3, N) (index 0: x, 1: y, 2: z) and its position (3, N). tool_offset_m: float or (N,)."""
+    n = q.shape[1]
+    th = q + _THETA0[:, None]
+    cos, sin = np.cos(th), np.sin(th)
+    x = np.zeros((3, n))
+    y = np.zeros((3, n))
+    z = np.zeros((3, n))
+    x[0], y[1], z[2] = 1.0, -1.0, -1.0  # base → 0: Rx(π)
+    p = np.zeros((3, n))
+    axes = np.empty((7, 3, n))
+    origins = np.empty((7, 3, n))
+    for i, d in enumerate(_D_L[:6]):  # α = π/2
+        axes[i] = z
+        origins[i] = p
+        c, s = cos[i], sin[i]
+        p = p + d * z
+        x, y, z = c * x + s * y, z, s * x - c * y  # x' = c·x + s·y, y' = z, z' = s·x − c·y
+    axes[6] = z
+    origins[6] = p
+    c, s = cos[6], sin[6]
+    p = p + _D_L[6] * z
+    x, y, z = c * x + s * y, s * x - c * y, -z  # α = π
+    return axes, origins, np.stack([x, y, z]), p + tool_offset_m * z
+
+
+def jacobian_batch(axes: np.ndarray, origins: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """`_jacobian_columns` batched: the Jacobian (6, 7, N), rows [v; ω], from `chain_batch`'s outputs."""
+    r = p[None] - origins  # (7, 3, N)
+    a0, a1, a2 = axes[:, 0], axes[:, 1], axes[:, 2]
+    r0, r1, r2 = r[:, 0], r[:, 1], r[:, 2]
+    return np.stack([a1 * r2 - a2 * r1, a2 * r0 - a0 * r2, a0 * r1 - a1 * r0, a0, a1, a2])
+
+
+def _solve_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with a·x = b for a (m, m, N), b (m, N): Gaussian elimination with partial pivoting, as LAPACK's
+    gesv (the same pivots; the operations in another order, so x agrees to rounding, not bit for bit)."""
+    m, _, n = a.shape
+    aug = np.concatenate([a, b[:, None]], axis=1)  # (m, m+1, N), a copy
+    cols = np.arange(n)
+    for k in range(m):
+        piv = k + np.argmax(np.abs(aug[k:, k]), axis=0)  # (N,)
+        swap = piv != k
+        if swap.any():
+            rows = aug[k].copy()
+            aug[k] = aug[piv, :, cols].T
+            aug[piv, :, cols] = rows.T
+        factor = aug[k + 1 :, k] / aug[k, k]  # (m-k-1, N)
+        aug[k + 1 :, k:] -= factor[:, None] * aug[k, k:][None]
+    x = np.empty((m, n))
+    for k in range(m - 1, -1, -1):
+        acc = aug[k, m] - (aug[k, k + 1 : m] * x[k + 1 :]).sum(axis=0) if k < m - 1 else aug[k, m]
+        x[k] = acc / aug[k, k]
+    return x
+
+
+def _well_conditioned_batch(a: np.ndarray) -> np.ndarray:
+    """`dls_solve`'s test, batched: aᵀa − σ₀²I positive definite (σ_min(a) > σ₀), by Cholesky's pivots."""
+    m = np.einsum("ijn,ikn->jkn", a, a)
+    m[np.arange(6), np.arange(6)] -= _DLS_SIGMA_MIN**2
+    ok = np.ones(a.shape[2], dtype=bool)
+    for k in range(6):
+        d = m[k, k]
+        ok &= d > 0.0
+        d = np.where(ok, d, 1.0)
+        col = m[k + 1 :, k] / d
+        m[k + 1 :, k + 1 :] -= col[:, None] * m[k, k + 1 :][None]
+    return ok
+
+
+def dls_solve_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`dls_solve` for a (6, 6, N) and b (6, N): the plain solve where σ_min > σ₀, the damped SVD elsewhere."""
+    x = _solve_batch(a, b)
+    bad = ~_well_conditioned_batch(a)
+    for i in np.flatnonzero(bad):  # near a singularity (rare): the scalar route, matrix by matrix
+        x[:, i] = _dls_svd(np.asfortranarray(a[:, :, i]), b[:, i])
+    return x
+
+
+def joint_velocities_batch(jac: np.ndarray, omega_in_base: np.ndarray, spin_rate,
+                           solver: DlsSolverBatch | None = None) -> np.ndarray:  # fmt: skip
+    """Eq. 20 (`joint_velocities_scalar`) batched: jac (6, 7, N), ω^R (3, N), spin (N,) or float → q̇ (7, N).
+    `solver`: a `DlsSolverBatch` that follows these systems from tick to tick (else `dls_solve_batch`)."""
+    n = jac.shape[2]
+    qd7 = -np.broadcast_to(np.asarray(spin_rate, dtype=float), (n,))
+    rhs = np.empty((6, n))
+    rhs[:3] = -jac[:3, 6] * qd7
+    rhs[3:] = omega_in_base
+    qd = np.empty((N_JOINTS, n))
+    a = jac[:, :6]
+    qd[:6] = dls_solve_batch(a, rhs) if solver is None else solver.solve(a, rhs)  # eq. 20, guarded
+    qd[6] = qd7
+    return qd
+
+
+def joint_limit_violations_batch(q: np.ndarray, *, margin_rad: float | np.ndarray = 0.0) -> np.ndarray:
+    """`check_joint_limits` batched: for q (7, N), the first joint (0-based) outside its limits less the
+    margin, −1 where all are inside."""
+    first = np.full(q.shape[1], -1)
+    for j, hi in reversed(_LIMITED_JOINTS):
+        first = np.where(np.abs(q[j]) > hi - margin_rad, j, first)
+    return first
+
+
+def rotation_error_batch(r_target: np.ndarray, r_actual: np.ndarray) -> np.ndarray:
+    """`rotation_error` for rotations given as (3, 3, N) arrays of [row, column]: (3, N) axis-angle vectors."""
+    r = np.einsum("ikn,jkn->ijn", r_target, r_actual)  # r_target @ r_actualᵀ
+    cos = np.clip((r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    w = np.stack([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    out = np.empty_like(w)
+    small = angle < 1e-9
+    near_pi = np.pi - angle < 1e-6
+    mid = ~(small | near_pi)
+    out[:, small] = 0.5 * w[:, small]
+    out[:, mid] = angle[mid] * w[:, mid] / (2.0 * np.sin(angle[mid]))
+    for i in np.flatnonzero(near_pi & ~small):  # near π (rare): the scalar route
+        out[:, i] = rotation_error(r_target[:, :, i], r_actual[:, :, i])
+    return out
+
+
+def inverse_kinematics_batch(
+    t_target_in_base: np.ndarray,
+    q_seed: np.ndarray,
+    tool_offset_m,
+    *,
+    tol_m: float = 1e-6,
+    tol_rad: float = 1e-6,
+    max_iter: int = 200,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`inverse_kinematics` for N targets (4, 4, N) from seeds (7, N): (q (7, N), ok (N,)). The damped Newton
+    steps of the scalar solver, each configuration stopping when it converges; ok is False where it did
+    not (the scalar solver raises there) or where the solution is outside the joint limits."""
+    q = np.array(q_seed, dtype=float)
+    n = q.shape[1]
+    tool = np.broadcast_to(np.asarray(tool_offset_m, dtype=float), (n,))
+    active = np.ones(n, dtype=bool)
+    done = np.zeros(n, dtype=bool)
+    for _ in range(max_iter):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        axes, origins, cols, p = chain_batch(q[:, idx], tool[idx])
+        rot = cols.transpose(1, 0, 2)  # [row, column, N]
+        err = np.concatenate([t_target_in_base[:3, 3][:, idx] - p,
+                              rotation_error_batch(t_target_in_base[:3, :3][:, :, idx], rot)])  # fmt: skip
+        conv = (np.sqrt((err[:3] ** 2).sum(axis=0)) < tol_m) & (np.sqrt((err[3:] ** 2).sum(axis=0)) < tol_rad)
+        done[idx[conv]] = True
+        active[idx[conv]] = False
+        step_idx = ~conv
+        if not step_idx.any():
+            break
+        jac = jacobian_batch(axes[:, :, step_idx], origins[:, :, step_idx], p[:, step_idx]).transpose(2, 0, 1)
+        e = err[:, step_idx].T  # (M, 6)
+        jjt = jac @ jac.transpose(0, 2, 1) + 1e-6 * np.eye(6)
+        step = (jac.transpose(0, 2, 1) @ np.linalg.solve(jjt, e[..., None]))[..., 0]  # (M, 7)
+        scale = np.minimum(1.0, 0.3 / np.maximum(1e-12, np.abs(step).max(axis=1)))  # at most 0.3 rad a step
+        q[:, idx[step_idx]] += (scale[:, None] * step).T
+    out = q.copy()
+    out[_LIMITED] = np.pi - np.mod(np.pi - out[_LIMITED], 2.0 * np.pi)  # wrap_limited_joints
+    ok = done & (joint_limit_violations_batch(out) < 0)
+    return out, ok
+
+
+class DlsSolverBatch:
+    """`dls_solve` for a sequence of slowly changing (6, 6, N) systems (eq. 20 tick after tick): the same answer
+    as `dls_solve_batch`, to rounding, at a fraction of its cost.
+
+    - Conditioning: `dls_solve` damps only where σ_min(a) ≤ σ₀. By Weyl's inequality σ_min(a) ≥ σ_min(a_ref) −
+      ‖a − a_ref‖_F, so while that bound stays above σ₀ (plus a margin for rounding) the plain solve is the
+      scalar route's choice; where it does not, σ_min is computed again (an SVD) and a_ref moves there (with the
+      conditions that have used half their margin, so that refreshes come in groups). Below σ₀, the damped SVD
+      route, matrix by matrix, as `dls_solve`.
+    - The solve: Gaussian elimination on the rows in the order partial pivoting chose at the last refresh (the
+      most common order for all that share it: one gather); a pivot that has become small against its row's
+      scale sends the condition to `_solve_batch`, which searches the pivots again.
+    """
+
+    MARGIN = 1e-6  # of σ_min above σ₀ that the bound must keep: far beyond any rounding of the scalar test
+
+    def __init__(self) -> None:
+        self._a_ref: np.ndarray | None = None
+        self._sigma_ref = np.zeros(0)
+        self._perm = np.zeros((6, 0), dtype=np.intp)
+        self._common = np.arange(6)
+        self._own = np.zeros(0, dtype=np.intp)  # the conditions whose order is not the common one
+
+    def _refresh(self, a: np.ndarray, idx: np.ndarray) -> None:
+        sub = a[:, :, idx]
+        assert self._a_ref is not None
+        self._a_ref[:, :, idx] = sub
+        self._sigma_ref[idx] = np.linalg.svd(sub.transpose(2, 0, 1), compute_uv=False)[:, -1]
+        self._perm[:, idx] = _pivot_order(sub)
+        self._own = np.flatnonzero((self._perm != self._common[:, None]).any(axis=0))
+
+    def solve(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        n = a.shape[2]
+        if self._a_ref is None or self._a_ref.shape[2] != n:
+            self._a_ref = a.copy()
+            self._sigma_ref = np.zeros(n)
+            self._perm = _pivot_order(a)
+            orders, counts = np.unique(self._perm.T, axis=0, return_counts=True)
+            self._common = orders[np.argmax(counts)]
+            self._refresh(a, np.arange(n))
+        diff = a - self._a_ref
+        drift = np.sqrt(np.einsum("ijn,ijn->n", diff, diff))
+        room = self._sigma_ref - (_DLS_SIGMA_MIN + self.MARGIN)
+        stale = drift >= room
+        if stale.any():
+            self._refresh(a, np.flatnonzero(stale | (drift >= 0.5 * room)))
+        x, weak = _solve_permuted(a[self._common], b[self._common])
+        own = self._own
+        if own.size:
+            xo, weak_o = _solve_permuted(np.take_along_axis(a[:, :, own], self._perm[:, None, own], axis=0),
+                                         np.take_along_axis(b[:, own], self._perm[:, own], axis=0))  # fmt: skip
+            x[:, own] = xo
+            weak[own] = weak_o
+        if weak.any():  # the pivot order no longer suits these: search the pivots again
+            idx = np.flatnonzero(weak)
+            self._refresh(a, idx)
+            x[:, idx] = _solve_batch(a[:, :, idx], b[:, idx])
+        for i in np.flatnonzero(self._sigma_ref <= _DLS_SIGMA_MIN + self.MARGIN):  # near σ₀: the scalar route
+            x[:, i] = dls_solve(np.asfortranarray(a[:, :, i]), b[:, i].copy())
+        return x
+
+
+def _pivot_order(a: np.ndarray) -> np.ndarray:
+    """The row order partial pivoting takes for each of the (m, m, N) matrices, (m, N)."""
+    m, _, n = a.shape
+    work = a.copy()
+    order = np.repeat(np.arange(m)[:, None], n, axis=1)
+    cols = np.arange(n)
+    for k in range(m):
+        piv = k + np.argmax(np.abs(work[k:, k]), axis=0)
+        rows, o = work[k].copy(), order[k].copy()
+        work[k] = work[piv, :, cols].T
+        work[piv, :, cols] = rows.T
+        order[k] = order[piv, cols]
+        order[piv, cols] = o
+        work[k + 1 :, k:] -= (work[k + 1 :, k] / work[k, k])[:, None] * work[k, k:][None]
+    return order
+
+
+def _solve_permuted(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian elimination on a (m, m, N) and b (m, N) with the rows in the order given, no pivot search;
+    (x, weak) with weak (N,) where a pivot fell below 1e-3 of its row's largest entry (x is not good there)."""
+    m, _, n = a.shape
+    aug = np.empty((m, m + 1, n))
+    aug[:, :m] = a
+    aug[:, m] = b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(m - 1):
+            aug[k + 1 :, k:] -= (aug[k + 1 :, k] / aug[k, k])[:, None] * aug[k, k:][None]
+        diag = np.abs(aug[_DIAG6[:m], _DIAG6[:m]])  # the pivots (m, N)
+        weak = ~(diag > 1e-3 * np.abs(a).max(axis=1)).all(axis=0)
+        x = np.empty((m, n))
+        x[m - 1] = aug[m - 1, m] / aug[m - 1, m - 1]
+        for k in range(m - 2, -1, -1):
+            x[k] = (aug[k, m] - (aug[k, k + 1 : m] * x[k + 1 :]).sum(axis=0)) / aug[k, k]
+    return x, weak
+
+
+_DIAG6 = np.arange(6)

@@ -34,6 +34,7 @@ from runner.cli import (  # noqa: E402
     run,
     session,
     sim,
+    sweep,
 )
 
 run.register(app)
@@ -55,6 +56,7 @@ robot.register(app)
 netft.register(app)
 sim.register(app)
 admittance.register(app)
+sweep.register(app)
 live.register(app)
 
 
