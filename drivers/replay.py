@@ -4,7 +4,7 @@ As rosbag2's player feeds unchanged subscribers on the bag's clock, these feed t
 (runner/trial/phases.py) on the log's: sleeping to a deadline jumps to the start of the next recorded tick;
 in a tick the arm answers with the joint state recorded in that tick, and the sensor's drain hands over the
 samples recorded in that tick, in their order. Commands go nowhere (open loop); the trial logs them as it
-always does, and runner/replay.py compares them with the recorded ones.
+always does, and runner/replay/compare.py compares them with the recorded ones.
 
 What a trial reads, and where the recording has it (`Tape`, built from a log by runner/log/tape.py; this
 module reads no file):

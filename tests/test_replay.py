@@ -28,7 +28,7 @@ from runner.lab.devices import NetFTSimRig, RigSpec, build_sim
 from runner.lab.operator import AutoOperator
 from runner.lab.session import SessionRunner, create_session
 from runner.log.tape import read_trial_log
-from runner.replay import replay_log
+from runner.replay.compare import replay_log
 from runner.trial import control
 from runner.trial.phases import ABORTED, FAILED, FINISHED, plan_joint_targets, run_trial
 from runner.trial.safety import SafetyMonitor

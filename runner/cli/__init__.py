@@ -1,8 +1,9 @@
 """The `valve` command: the front door for the three jobs (run, analyze, dry run).
 
-One module per command group: run (run, plan), session (resume, status, recover), analysis (analyze, inspect),
-robot (the Gen3), netft (the sensor), sim (simulation tools), admittance, bench. Each adds its commands with
-`register(app)`; the order here is the order of `valve --help`.
+One module per command group: run (run, plan, protocols), session (resume, status, recover), analysis (analyze,
+inspect), replay, live (replay-live, and run's --live options with panel.py), sweep, bench; then the groups: robot
+(the Gen3), netft (the sensor), sim (simulation tools), admittance. Each adds its commands with `register(app)`;
+the order here is the order of `valve --help`.
 """
 
 from __future__ import annotations
@@ -37,11 +38,13 @@ from runner.cli import (  # noqa: E402
     sweep,
 )
 
-run.register(app)
-session.register(app)
-analysis.register(app)
-bench.register(app)
-replay.register(app)
+run.register(app)  # run, plan, protocols
+session.register(app)  # resume, status, recover
+analysis.register(app)  # analyze, inspect
+replay.register(app)  # replay
+live.register(app)  # replay-live
+sweep.register(app)  # sweep
+bench.register(app)  # bench
 
 
 @app.command()
@@ -52,12 +55,10 @@ def version() -> None:
     typer.echo(__version__)
 
 
-robot.register(app)
+robot.register(app)  # the groups, one per device and per job
 netft.register(app)
 sim.register(app)
 admittance.register(app)
-sweep.register(app)
-live.register(app)
 
 
 def main() -> None:

@@ -3,7 +3,7 @@
 Without --set, a regression check: per log, the ticks compared and the largest joint-speed difference; exit 1 if a
 log differs by more than the tolerance, naming the first differing tick, topic field and both values. With --set, a
 what-if (another β, another admittance policy) on the same measurements, open loop, labelled as such; exit 0.
---out DIR writes each log's recomputed messages beside its own (an MCAP) and a figure (runner/replay_files.py).
+--out DIR writes each log's recomputed messages beside its own (an MCAP) and a figure (runner/replay/files.py).
 
 Exit codes: 0 every log replayed (and, without --set, matched); 1 a log differs; 2 a log could not be replayed
 (not a trial log, an unsupported record format, inputs missing: the message says which) or bad arguments.
@@ -45,8 +45,8 @@ def replay(
     """Replay trial logs: recompute every tick's joint command with today's code and compare it with the log's."""
     from analysis.load import find_logs
     from runner.log.tape import log_stem
-    from runner.replay import Refused, ReplayReport, replay_logs
-    from runner.replay_files import output_paths
+    from runner.replay.compare import Refused, ReplayReport, replay_logs
+    from runner.replay.files import output_paths
 
     console, err = ui.console, ui.err_console
     if not (math.isfinite(tolerance) and tolerance >= 0):

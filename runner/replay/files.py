@@ -22,7 +22,7 @@ from mcap.writer import CompressionType, Writer
 
 from protocols import record
 from runner import __version__
-from runner.replay import COMPARED_TOPICS, ReplayReport
+from runner.replay.compare import COMPARED_TOPICS, ReplayReport
 
 _OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 

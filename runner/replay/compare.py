@@ -386,7 +386,7 @@ def replay_to(
     except LogRefused as exc:
         return Refused(exc.path, exc.reason)
     if out_dir is not None:
-        from runner.replay_files import write_outputs
+        from runner.replay.files import write_outputs
 
         report.written = write_outputs(report, out_dir)
     report.recorder = report.recorded = None
