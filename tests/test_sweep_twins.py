@@ -13,6 +13,7 @@ import pytest
 
 from drivers import kinematics as kin
 from drivers.sim import valve
+from drivers.sim.world import SensorNoiseBatch
 from runner.trial import control
 from runner.trial.filters import LowPass, LowPassBatch
 
@@ -181,3 +182,21 @@ def test_the_tick_by_tick_solver_answers_as_dls_solve() -> None:
         for i in range(m):
             ref = kin.dls_solve(np.asfortranarray(a[:, :, i]), b[:, i].copy())
             assert np.abs(x[:, i] - ref).max() <= 1e-11 * max(1.0, np.abs(ref).max()), (step, i)
+
+
+def test_the_batched_noise_is_each_sensors_own_stream() -> None:
+    """SensorNoiseBatch's rows and blocks, however they are interleaved, are the rows each `SimWrenchSensor`
+    draws from `default_rng(seed)`: six σ-scaled normals per sample, in order."""
+    seeds = [3, 0, 41, 7]
+    sigma = RNG.uniform(1e-4, 1e-2, (len(seeds), 6))
+    batch = SensorNoiseBatch(seeds, sigma)
+    got = [[batch.rows(i, 5 + i)] for i in range(len(seeds))]  # the moves' draws: a different count each
+    for n in (256, 3, 256):
+        block = batch.block(n, np.arange(len(seeds)))
+        assert block.shape == (n, 6, len(seeds)) and block.flags.c_contiguous
+        for i in range(len(seeds)):
+            got[i].append(block[:, :, i])
+    for i, seed in enumerate(seeds):
+        rows = np.concatenate(got[i])
+        ref = np.random.default_rng(seed).normal(0.0, 1.0, (rows.shape[0], 6)) * sigma[i]
+        assert np.array_equal(rows, ref) and np.array_equal(np.signbit(rows), np.signbit(ref))
