@@ -12,12 +12,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
 from runner.cli import app
-from runner.studies.sweep import design, engine, results
+from runner.studies.sweep import design, engine, figures, results
 from runner.studies.sweep.run import run_sweep
 from runner.studies.sweep.spec import SpecError, load_spec
 
@@ -305,3 +306,22 @@ def test_ctrl_c_keeps_the_finished_batches_and_says_how_to_resume(small, tmp_pat
     result = RUNNER.invoke(app, ["sweep", str(spec_path), "--out", str(out), "--resume", "--workers", "2"])
     assert result.exit_code == 0, result.output
     assert _table(whole).equals(_table(out))
+
+
+def test_the_summary_says_when_a_long_axis_shows_only_some_of_its_values(tmp_path) -> None:
+    """A 41-value axis is shown by five of its values: the summary says so, and what it shows is those values'
+    own share converged (the ends and the middle of a synthetic table where only the middle converges)."""
+    body = '[axes]\ntilt_x0_deg = { start = -20.0, stop = 20.0, num = 41 }\ntilt_y0_deg = [0.0, 1.0]\n'
+    spec = load_spec(_spec(tmp_path, body))
+    xs = np.repeat(np.linspace(-20.0, 20.0, 41), 2)
+    conv = np.abs(xs) < 0.5
+    df = pd.DataFrame({"tilt_x0_deg": xs, "tilt_y0_deg": np.tile([0.0, 1.0], 41),
+                       "outcome": np.where(conv, "converged", "not_converged"),
+                       "convergence_time_s": np.where(conv, 12.5, np.nan)})  # fmt: skip
+    text = figures.summary_markdown(df, spec, {"counts": {}}, [], tmp_path)
+    section = text.split("### tilt_x0_deg")[1].split("###")[0]
+    assert "41 values; five of them here" in section
+    rows = [ln for ln in section.splitlines() if ln.startswith("| ") and not ln.startswith("| value")]
+    assert [r.split("|")[1].strip() for r in rows] == ["-20", "-10", "0", "10", "20"]
+    assert [r.split("|")[2].strip() for r in rows] == ["0%", "0%", "100%", "0%", "0%"]
+    assert "five of them" not in text.split("### tilt_y0_deg")[1]

@@ -169,9 +169,12 @@ def summary_markdown(df: pd.DataFrame, spec: SweepSpec, meta: dict[str, Any], ma
         g = df.assign(_v=level.to_numpy()).groupby("_v")
         share = g["outcome"].apply(lambda o: float((o == "converged").mean()))
         t = g["convergence_time_s"].median()
-        if len(order) > 12:  # a long axis: its ends and middle
+        lines += [f"### {axis.key}", ""]
+        if len(order) > 12:  # a long axis: its ends, quartiles and middle (the figures and the table have all)
+            lines += [f"{len(order)} values; five of them here (the ends, the quartiles, the middle): "
+                      f"results.parquet and the figures have every one.", ""]  # fmt: skip
             order = [order[0], order[len(order) // 4], order[len(order) // 2], order[3 * len(order) // 4], order[-1]]
-        lines += [f"### {axis.key}", "", "| value | share converged | median time (s) |", "|---|---|---|"]
+        lines += ["| value | share converged | median time (s) |", "|---|---|---|"]
         lines += [f"| {v if isinstance(v, str) else format(v, '.4g')} | {share.get(v, math.nan):.0%} | "
                   f"{_fmt(t.get(v, math.nan), '.2f')} |" for v in order]  # fmt: skip
         lines.append("")
