@@ -38,7 +38,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +47,7 @@ from mcap.reader import make_reader
 from drivers import rt
 from drivers.clock import MonotonicClock, SimClock
 from protocols import record
-from protocols.schema import Protocol, ProtocolError, Trial, load_protocol
+from protocols.schema import Protocol, Trial, load_protocol
 from runner import __version__
 from runner.lab.devices import Rig, RigNotReady, RigSpec, SimRig, TrialDevices, build_sim
 from runner.lab.interrupt import NoInterrupts, die_with_parent, ignore_in_worker, pid_alive
@@ -915,18 +915,3 @@ def _all_ran(results: list[TrialResult]) -> str:
     rest = Counter(r.status for r in results if r.status != FINISHED)
     return f"no trial left to run: {done} of {len(results)} finished (" + ", ".join(
         f"{n} {status}" for status, n in sorted(rest.items())) + ")"  # fmt: skip
-
-
-def result_row(r: TrialResult) -> dict:
-    return asdict(r)
-
-
-def load_for_resume(directory: Path, protocol_path: Path | None = None) -> tuple[Session, Protocol]:
-    """Open (and lock) a session and its protocol for `valve resume`; raises SessionError/ProtocolError."""
-    session = open_session(directory)
-    try:
-        protocol = session_protocol(session, protocol_path)
-    except (SessionError, ProtocolError):
-        session.close()
-        raise
-    return session, protocol
