@@ -34,7 +34,7 @@ _HOME = {
     "correction_phase": "metrics",
     "DEFAULT_SETTLED_FRACTION": "metrics",
     "distribution": "metrics",
-    "last_revolution": "metrics",
+    "last_revolution": "revolution",
     "settled_window": "metrics",
     "STATS": "metrics",
     "TrialResult": "metrics",

@@ -35,6 +35,7 @@ from protocols import record
 
 from .convergence import DEFAULT_THRESHOLD_NM, ConvergenceRule, convergence_rule, convergence_time, longest_stay_s
 from .load import LoadedLog
+from .revolution import last_revolution
 from .signal import DEFAULT_FILTER_HZ, causal_lowpass
 
 __all__ = [
@@ -97,28 +98,6 @@ def correction_phase(state: pd.DataFrame, events: pd.DataFrame) -> tuple[pd.Data
             return state, "no samples inside the correction phase events; all samples used"
         return state, "no correction phase event; all samples used"
     return state, "no phase events; all samples used"
-
-
-def last_revolution(theta_rad: np.ndarray, turns: float = 0.5) -> tuple[np.ndarray, bool]:
-    """Mask of the samples within ``turns`` revolutions (of unwrapped θ) of the last one.
-
-    The default is half a turn: the torque-plane radius and the kinks of n repeat twice a turn, so
-    half a turn holds one whole cycle — and no more of the approach than a trial that stops half a
-    turn after converging has. Returns (mask, complete): ``complete`` is False when θ spans less
-    than that, and the mask then selects every sample.
-    """
-    th = np.asarray(theta_rad, dtype=float)
-    ok = np.isfinite(th)
-    if th.size == 0 or not ok.all():
-        return np.ones(th.size, dtype=bool), False
-    u = np.unwrap(th)
-    span = abs(u[-1] - u[0])
-    window = 2 * math.pi * turns
-    if span < window:
-        return np.ones(th.size, dtype=bool), False
-    if u[-1] >= u[0]:
-        return u >= u[-1] - window, True
-    return u <= u[-1] + window, True
 
 
 def _radius(state: pd.DataFrame, t: np.ndarray, tau_x: np.ndarray, tau_y: np.ndarray, filter_hz: float | None):

@@ -325,3 +325,11 @@ def test_the_summary_says_when_a_long_axis_shows_only_some_of_its_values(tmp_pat
     assert [r.split("|")[1].strip() for r in rows] == ["-20", "-10", "0", "10", "20"]
     assert [r.split("|")[2].strip() for r in rows] == ["0%", "0%", "100%", "0%", "0%"]
     assert "five of them" not in text.split("### tilt_y0_deg")[1]
+
+
+def test_a_sweep_worker_runs_a_batch_without_pandas_scipy_signal_or_matplotlib() -> None:
+    """A batch's worker needs the engine, the design and the row metrics only: the libraries of the offline
+    analysis and the report (pandas, scipy.signal, matplotlib; seconds of import on a slow host) stay out."""
+    code = ("import sys\nfrom runner.studies.sweep import design, engine, executor, metrics\n"
+            "heavy = {'matplotlib', 'scipy.signal', 'pandas'} & set(sys.modules)\nassert not heavy, sorted(heavy)")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])

@@ -36,6 +36,12 @@ def _levels(values: pd.Series, bins: int = 25) -> tuple[pd.Series, list[Any]]:
     return pd.Series(centres[idx], index=values.index), centres.tolist()
 
 
+def _outcome_shares(df: pd.DataFrame, keys) -> pd.DataFrame:
+    """Per group of `keys`, the share of its conditions with each outcome (a column per OUTCOMES)."""
+    onehot = pd.DataFrame({o: (df["outcome"] == o).to_numpy(dtype=float) for o in OUTCOMES}, index=df.index)
+    return onehot.groupby(keys).mean()
+
+
 def _is_numeric(s: pd.Series) -> bool:
     return pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s)
 
@@ -48,9 +54,10 @@ def tilt_maps(df: pd.DataFrame, out: Path) -> list[Path]:
 
     x, xs = _levels(df["tilt_x0_deg"])
     y, ys = _levels(df["tilt_y0_deg"])
-    g = df.assign(_x=x.to_numpy(), _y=y.to_numpy()).groupby(["_y", "_x"])
-    conv = g["outcome"].apply(lambda o: float((o == "converged").mean())).unstack().reindex(index=ys, columns=xs)
-    time_med = g["convergence_time_s"].median().unstack().reindex(index=ys, columns=xs)
+    keys = [y.to_numpy(), x.to_numpy()]
+    shares = _outcome_shares(df, keys)  # each cell's share of each outcome (one groupby, not one per outcome)
+    conv = shares["converged"].unstack().reindex(index=ys, columns=xs)
+    time_med = df["convergence_time_s"].groupby(keys).median().unstack().reindex(index=ys, columns=xs)
     made = []
     fig, ax = plt.subplots(figsize=(6.4, 5.2), dpi=120)
     mesh = ax.pcolormesh(xs, ys, np.ma.masked_invalid(time_med.to_numpy()), shading="nearest", cmap="viridis")
@@ -68,7 +75,7 @@ def tilt_maps(df: pd.DataFrame, out: Path) -> list[Path]:
     made.append(path)
     fig, axes = plt.subplots(1, len(OUTCOMES), figsize=(12, 3.4), dpi=110, sharey=True)
     for ax, outcome in zip(axes, OUTCOMES, strict=True):
-        share = g["outcome"].apply(lambda o, k=outcome: float((o == k).mean())).unstack().reindex(index=ys, columns=xs)
+        share = shares[outcome].unstack().reindex(index=ys, columns=xs)
         mesh = ax.pcolormesh(xs, ys, share.to_numpy(), shading="nearest", cmap="Greys", vmin=0.0, vmax=1.0)
         ax.set_title(outcome.replace("_", " "), color=_COLORS[outcome])
         ax.set_xlabel("θx0 (°)")
@@ -90,9 +97,8 @@ def axis_curve(df: pd.DataFrame, key: str, out: Path) -> Path:
     col = df[key]
     numeric = _is_numeric(col)
     level, order = _levels(col) if numeric else (col.astype(str), sorted(col.astype(str).unique()))
-    g = df.assign(_v=level.to_numpy()).groupby("_v")
-    share = g["outcome"].apply(lambda o: float((o == "converged").mean())).reindex(order)
-    t = g["convergence_time_s"].median().reindex(order)
+    share = _outcome_shares(df, level.to_numpy())["converged"].reindex(order)
+    t = df["convergence_time_s"].groupby(level.to_numpy()).median().reindex(order)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     pos = order if numeric else list(range(len(order)))
     ax.plot(pos, share.to_numpy(), "o-", color=_COLORS["converged"], label="share converged")
@@ -166,9 +172,8 @@ def summary_markdown(df: pd.DataFrame, spec: SweepSpec, meta: dict[str, Any], ma
         if col.map(lambda v: isinstance(v, list | tuple | np.ndarray)).any():
             continue
         level, order = _levels(col) if _is_numeric(col) else (col.astype(str), sorted(col.astype(str).unique()))
-        g = df.assign(_v=level.to_numpy()).groupby("_v")
-        share = g["outcome"].apply(lambda o: float((o == "converged").mean()))
-        t = g["convergence_time_s"].median()
+        share = _outcome_shares(df, level.to_numpy())["converged"]
+        t = df["convergence_time_s"].groupby(level.to_numpy()).median()
         lines += [f"### {axis.key}", ""]
         if len(order) > 12:  # a long axis: its ends, quartiles and middle (the figures and the table have all)
             lines += [f"{len(order)} values; five of them here (the ends, the quartiles, the middle): "

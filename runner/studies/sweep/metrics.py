@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from analysis.convergence import convergence_rule, convergence_time
-from analysis.metrics import last_revolution
+from analysis.revolution import last_revolution
 from protocols.schema import Protocol
 
 ROW_METRICS = ("convergence_time_s", "end_n", "end_tilt_deg", "peak_torque_xy_nm", "peak_correction_rate_deg_s")
