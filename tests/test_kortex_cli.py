@@ -359,6 +359,26 @@ def test_run_on_an_arm_that_refuses_the_connection_is_one_clear_line(gen3, tmp_p
     ]
 
 
+def test_run_debug_adds_the_traceback_of_the_devices_that_did_not_open(gen3, tmp_path):
+    from drivers.sim.netft_server import SimNetFTServer
+    from runner.cli import app
+
+    port = closed_port()
+    with SimNetFTServer("127.0.0.1", 0, http_port=0, rate_hz=1000) as box:
+        done = CliRunner().invoke(app, [
+            "run", str(HARDWARE), "--robot", f"127.0.0.1:{port}", "--sensor", "netft", "--netft-host", "127.0.0.1",
+            "--netft-port", str(box.port), "--netft-http-port", str(box.http_port), "--out", str(tmp_path / "s"),
+            "--yes", "--limit", "1", "--debug",
+        ])  # fmt: skip
+    assert done.exit_code == 1, done.output
+    assert "Traceback" in done.stderr and "ConnectionRefusedError" in done.stderr
+    assert "Traceback" not in done.stdout
+    assert [ln for ln in done.stdout.splitlines() if ln.startswith("error:")] == [
+        f"error: could not open the devices (hardware/netft): cannot reach the Gen3 at 127.0.0.1:{port}: connection "
+        "refused on the TCP port (is this the arm's address, and has the arm finished booting?)"
+    ]
+
+
 def test_plan_hardware_checks_what_the_hardware_run_needs(gen3, monkeypatch, tmp_path):
     from runner.cli import app
 

@@ -510,3 +510,25 @@ def test_a_box_that_does_not_answer_stops_the_session_before_the_arm_starts(tmp_
     assert gen3.names() == []  # the sensor is opened first: the arm was never connected
     assert states(out) == {load_protocol(HARDWARE).trials()[0].trial_id: "planned"}
     assert journal(out)[-1]["state"] == "session_stopped" and "NetFTError" in journal(out)[-1]["reason"]
+
+
+@pytest.mark.parametrize("debug", [False, True], ids=["plain", "debug"])
+def test_a_trial_that_fails_is_one_line_and_debug_adds_its_traceback(tmp_path: Path, gen3, box, debug) -> None:
+    """The gripper refuses to close: the trial ends failed (journal and end table say why, one line each);
+    `--debug` adds the traceback on stderr, stdout stays as it was."""
+    double = importlib.import_module("kortex_api._sim")
+    gen3.fail_next["SendGripperCommand"] = double.server_error(double.E.ROBOT_IN_FAULT, "gripper refused")
+    out = tmp_path / "s"
+    args = ["run", HARDWARE, *_hardware_args(box, out), "--yes", "--limit", "1", *FAST,
+            "--set", "arm.approach_offset_m=0.01", "--set", "controller.rate_hz=20",
+            *(a for w in WALL for a in ("--set", w)), *(["--debug"] if debug else [])]  # fmt: skip
+    res = valve(*args, input="y\ny\n")
+    assert res.exit_code == 1, res.output
+    (tid,) = json.loads((out / "session.json").read_text())["trials"]
+    assert states(out) == {tid: "failed"}
+    assert "gripper refused" in journal(out)[-2]["reason"], journal(out)[-2:]
+    assert "Traceback" not in res.stdout
+    if debug:
+        assert f"{tid} failed:" in res.stderr and "Traceback" in res.stderr and "gripper refused" in res.stderr
+    else:
+        assert "Traceback" not in res.stderr

@@ -20,7 +20,6 @@ import contextlib
 import json
 import math
 import time
-import traceback
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +30,8 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from runner.cli.ui import console, err_console, moved
+from runner.cli.ui import DEBUG as _DEBUG
+from runner.cli.ui import console, moved, set_debug, traceback_if_debug
 
 if TYPE_CHECKING:
     from drivers.kortex import KortexArm, KortexStatus
@@ -40,7 +40,6 @@ _HOST = typer.Argument(..., metavar="HOST", help="The arm's address (Kinova's de
 _HOST_OPT = typer.Option(..., "--host", metavar="HOST", help="The arm's address (Kinova's default is 192.168.1.10).")
 _YES = typer.Option(False, "--yes", "-y", help="Do not ask for confirmation.")
 _TIMEOUT = typer.Option(30.0, "--timeout", min=0.1, max=300.0, help="Longest wait for the move to end (s).")
-_DEBUG = typer.Option(False, "--debug", help="On a failure, print the traceback too.")
 
 # Hardware facts (reference/hardware.md) for the plausibility checks of `robot check`.
 _TORQUE_LIMIT_NM = (39.0, 39.0, 39.0, 39.0, 9.0, 9.0, 9.0)
@@ -85,8 +84,8 @@ def _reported(host: str, debug: bool = False) -> Iterator[None]:
         console.print(f"[yellow]interrupted (Ctrl-C)[/]: the session with the Gen3 at {escape(host)} was closed")
         raise typer.Exit(130) from None
     except Exception as exc:
-        if debug:
-            err_console.print(escape("".join(traceback.format_exception(exc))), highlight=False, soft_wrap=True)
+        set_debug(debug)
+        traceback_if_debug(exc)
         _say_failure(host, exc)
         raise typer.Exit(1) from None
 

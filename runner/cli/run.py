@@ -39,13 +39,14 @@ from runner.cli.live import (
     open_view,
     plan_estimates,
 )
-from runner.cli.ui import console, error
+from runner.cli.ui import DEBUG, DebugTracebacks, console, error, set_debug, traceback_if_debug
 from runner.lab.devices import RigError, RigSpec, open_rig, preflight
 from runner.lab.interrupt import Interrupts
 from runner.lab.journal import ANSWER, SESSION_STOPPED
 from runner.lab.operator import PLAN, Answer, AutoOperator, TerminalOperator
 from runner.lab.plan import SessionPlan, plan_session
 from runner.lab.session import (
+    SESSION_LOGGER,
     Session,
     SessionError,
     SessionObserver,
@@ -84,18 +85,28 @@ class _ConsoleLog(logging.Handler):
 
 
 @contextlib.contextmanager
-def console_logging() -> Iterator[None]:
-    """INFO and up reach the trial logs (/events); WARNING and up are also shown."""
+def console_logging(debug: bool = False) -> Iterator[None]:
+    """INFO and up reach the trial logs (/events); WARNING and up are also shown. `debug` (--debug): the
+    traceback of a trial that failed too, which the session logs at DEBUG (on stderr; never in a log)."""
+    set_debug(debug)
     root = logging.getLogger()
     handler = _ConsoleLog(logging.WARNING)
     level = root.level
     root.addHandler(handler)
     root.setLevel(min(level, logging.INFO) if level else logging.INFO)
+    session_log = logging.getLogger(SESSION_LOGGER)
+    tracebacks = DebugTracebacks(logging.DEBUG)
+    session_level = session_log.level
+    if debug:
+        session_log.addHandler(tracebacks)
+        session_log.setLevel(logging.DEBUG)
     try:
         yield
     finally:
         root.removeHandler(handler)
         root.setLevel(level)
+        session_log.removeHandler(tracebacks)
+        session_log.setLevel(session_level)
 
 
 # Checks before anything starts --------------------------------------------------------------------
@@ -151,6 +162,7 @@ def checked_physics(spec: RigSpec, protocol) -> None:
         require_pydrake()
         DrakeContactParams.from_sim_config(protocol.sim, path=spec.physics_params or None)
     except (ImportError, ValueError, OSError) as exc:
+        traceback_if_debug(exc)
         fail(str(exc))
 
 
@@ -161,8 +173,10 @@ def checked_preflight(spec: RigSpec) -> None:
     except RigError as exc:
         fail(str(exc))
     except ImportError as exc:  # drivers.kortex.KortexApiMissingError: its message has the install steps
+        traceback_if_debug(exc)
         fail(str(exc))
     except Exception as exc:  # e.g. KortexCredentialsError: says where credentials are looked for
+        traceback_if_debug(exc)
         fail(f"{type(exc).__name__}: {exc}")
 
 
@@ -302,6 +316,7 @@ def execute(
             try:
                 rig = stack.enter_context(open_rig(spec, protocol))
             except Exception as exc:  # nothing ran: the box or the arm did not answer, or refused
+                traceback_if_debug(exc)
                 journal.append("", SESSION_STOPPED, f"devices: {type(exc).__name__}: {exc}")
                 error(escape(f"could not open the devices ({spec.kind}): {exc}"))
                 return EXIT_INCOMPLETE
@@ -397,9 +412,10 @@ def run(
     live_host: str = LIVE_HOST,
     live_rate: float = LIVE_RATE,
     panel: bool = PANEL,
+    debug: bool = DEBUG,
 ) -> None:
     """Run every trial of PROTOCOL into a session directory: one MCAP log per trial and a journal."""
-    with console_logging():
+    with console_logging(debug):
         protocol = load_checked(protocol_path, overrides)
         view_opts = LiveOptions(live, live_host, live_port, live_rate, panel)
         check_live(view_opts)
@@ -438,8 +454,10 @@ def plan(
     overrides: list[str] = _SET,
     limit: int = _LIMIT,
     hardware: bool = typer.Option(False, "--hardware", help="Plan as the real arm runs: each trial from the last."),
+    debug: bool = DEBUG,
 ) -> None:
     """Expand PROTOCOL's grid, check every trial's poses (reach, joint limits, safety envelope), estimate the time."""
+    set_debug(debug)
     protocol = load_checked(protocol_path, overrides)
     trials = protocol.trials()[:limit] if limit else protocol.trials()
     spec = RigSpec(driver="hardware", sensor="netft") if hardware else None
@@ -459,6 +477,7 @@ def checked_kortex_install() -> None:
     try:
         preflight_kortex()
     except Exception as exc:  # KortexApiMissingError (why, then the install steps) or KortexCredentialsError
+        traceback_if_debug(exc)
         first, _, hint = str(exc).partition("\n")
         error(escape(f"the hardware run cannot start: {first}"))
         if hint:

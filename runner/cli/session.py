@@ -30,7 +30,7 @@ from runner.cli.run import (
     fail,
     plan_prompt,
 )
-from runner.cli.ui import console, err_console
+from runner.cli.ui import DEBUG, console, err_console
 from runner.lab.interrupt import Interrupts
 from runner.lab.journal import FINISHED, PLANNED, Damage
 from runner.lab.session import (
@@ -74,11 +74,12 @@ def resume(
     live_host: str = view.LIVE_HOST,
     live_rate: float = view.LIVE_RATE,
     panel: bool = view.PANEL,
+    debug: bool = DEBUG,
 ) -> None:
     """Run the trials of DIR that did not finish, after checking the protocol hash and the driver kind."""
     view_opts = view.LiveOptions(live, live_host, live_port, live_rate, panel)
     view.check_live(view_opts)
-    with console_logging():
+    with console_logging(debug):
         try:
             session = read_session(directory)
             _warn_damage(session, check_journal(session))

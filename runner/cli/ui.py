@@ -3,16 +3,45 @@
 from __future__ import annotations
 
 import functools
+import logging
 import shutil
+import traceback
 from collections.abc import Callable
 from typing import Any
 
+import typer
 from rich.console import Console
+from rich.markup import escape
 
 # Wide enough for the trial tables when the output is a pipe or a CI log (rich assumes 80 there).
 console = Console(width=max(120, shutil.get_terminal_size((120, 40)).columns))
 # Notes that must not mix into a command's stdout (its --json output, say).
 err_console = Console(stderr=True, width=console.width)
+
+
+DEBUG = typer.Option(False, "--debug", help="On a failure, print the traceback too (on stderr).")
+_debug = False
+
+
+def set_debug(on: bool) -> None:
+    """--debug for this command: tracebacks of the errors it reports in one line, and of a trial that failed."""
+    global _debug
+    _debug = on
+
+
+def traceback_if_debug(exc: BaseException) -> None:
+    """With --debug, the traceback of an error the command reports in one line (stderr; stdout keeps the line)."""
+    if _debug:
+        err_console.print(escape("".join(traceback.format_exception(exc))), highlight=False, soft_wrap=True)
+
+
+class DebugTracebacks(logging.Handler):
+    """With --debug: the tracebacks the library logs at DEBUG (a trial that failed: runner.lab.session)."""
+
+    def emit(self, rec: logging.LogRecord) -> None:
+        if rec.exc_info and rec.exc_info[1] is not None:
+            err_console.print(escape(rec.getMessage()), highlight=False, soft_wrap=True)
+            traceback_if_debug(rec.exc_info[1])
 
 
 def error(message: str) -> None:

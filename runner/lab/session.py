@@ -30,6 +30,7 @@ import contextlib
 import fcntl
 import functools
 import json
+import logging
 import multiprocessing as mp
 import os
 import socket
@@ -76,7 +77,11 @@ JOURNAL_FILE = "journal.jsonl"
 LOCK_FILE = "session.lock"
 SESSION_FORMAT = 1  # of session.json; a reader refuses a format it does not know
 
-__all__ = ["Journal", "Session", "SessionError", "SessionRunner", "create_session", "open_session", "run_sim_trial"]
+SESSION_LOGGER = __name__  # a trial that failed is logged here at DEBUG with its traceback (the CLI's --debug)
+_log = logging.getLogger(SESSION_LOGGER)
+
+__all__ = ["SESSION_LOGGER", "Journal", "Session", "SessionError", "SessionRunner", "create_session", "open_session",
+           "run_sim_trial"]
 
 
 class SessionError(RuntimeError):
@@ -881,6 +886,7 @@ class SessionRunner:
                 confirm=lambda text: self.operator.ask(t.trial_id, GRASP, text), on_log=self.on_log,
             )  # fmt: skip
         except Exception as exc:  # run_trial already stopped the arm and closed the log as failed
+            _log.debug("%s failed:", t.trial_id, exc_info=exc)  # the traceback, for `--debug`
             return TrialResult(
                 t.trial_id, FAILED, f"{type(exc).__name__}: {exc}", path=str(path) if path.exists() else ""
             )
@@ -889,6 +895,7 @@ class SessionRunner:
         try:
             r = fut.result()
         except Exception as exc:  # a worker that died or raised; its trial code stopped its arm
+            _log.debug("%s failed:", t.trial_id, exc_info=exc)  # the traceback (the worker's within it), for --debug
             path = Path(self.session.directory) / f"{t.trial_id}.mcap"
             r = TrialResult(t.trial_id, FAILED, f"{type(exc).__name__}: {exc}", path=str(path) if path.exists() else "")
         self._inflight.pop(t.trial_id, None)
