@@ -31,7 +31,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from runner.cli.ui import DEBUG as _DEBUG
-from runner.cli.ui import console, moved, set_debug, traceback_if_debug
+from runner.cli.ui import console, moved, print_traceback
 
 if TYPE_CHECKING:
     from drivers.kortex import KortexArm, KortexStatus
@@ -84,8 +84,8 @@ def _reported(host: str, debug: bool = False) -> Iterator[None]:
         console.print(f"[yellow]interrupted (Ctrl-C)[/]: the session with the Gen3 at {escape(host)} was closed")
         raise typer.Exit(130) from None
     except Exception as exc:
-        set_debug(debug)
-        traceback_if_debug(exc)
+        if debug:
+            print_traceback(exc)
         _say_failure(host, exc)
         raise typer.Exit(1) from None
 

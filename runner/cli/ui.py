@@ -29,19 +29,24 @@ def set_debug(on: bool) -> None:
     _debug = on
 
 
+def print_traceback(exc: BaseException) -> None:
+    """The traceback of `exc` on stderr (stdout keeps the command's one error line)."""
+    err_console.print(escape("".join(traceback.format_exception(exc))), highlight=False, soft_wrap=True)
+
+
 def traceback_if_debug(exc: BaseException) -> None:
-    """With --debug, the traceback of an error the command reports in one line (stderr; stdout keeps the line)."""
+    """With --debug, the traceback of an error the command reports in one line."""
     if _debug:
-        err_console.print(escape("".join(traceback.format_exception(exc))), highlight=False, soft_wrap=True)
+        print_traceback(exc)
 
 
 class DebugTracebacks(logging.Handler):
-    """With --debug: the tracebacks the library logs at DEBUG (a trial that failed: runner.lab.session)."""
+    """--debug's handler: the tracebacks the library logs at DEBUG (a trial that failed: runner.lab.session)."""
 
     def emit(self, rec: logging.LogRecord) -> None:
         if rec.exc_info and rec.exc_info[1] is not None:
             err_console.print(escape(rec.getMessage()), highlight=False, soft_wrap=True)
-            traceback_if_debug(rec.exc_info[1])
+            print_traceback(rec.exc_info[1])
 
 
 def error(message: str) -> None:
