@@ -335,26 +335,35 @@ class _Header:
     repetitions: int = _param("int", 1, _ge(1))
 
 
+def read_text(path: str | Path, error: Callable[[str, str, str], Exception] = ProtocolError) -> str:
+    """A TOML file's text; `error(source, "", reason)` (ProtocolError, or the caller's, e.g. a sweep's SpecError)
+    when it cannot be read or is not UTF-8."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(str(path), "", f"not UTF-8 text: {exc}") from exc
+    except OSError as exc:
+        raise error(str(path), "", f"cannot read: {exc.strerror or exc}") from exc
+
+
+def read_toml(path: str | Path, error: Callable[[str, str, str], Exception] = ProtocolError) -> dict[str, Any]:
+    """A TOML file's table, with `read_text`'s errors and `error(source, "", "invalid TOML: …")`."""
+    text = read_text(path, error)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(str(path), "", f"invalid TOML: {exc}") from exc
+
+
 def load_arm_config(path: str | Path) -> ArmConfig:
     """Only the [arm] table of a protocol file (the tool transform `valve robot teach` needs), checked as usual."""
-    source = str(path)
-    try:
-        raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ProtocolError(source, "", f"cannot read: {exc.strerror or exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ProtocolError(source, "", f"invalid TOML: {exc}") from exc
-    return _build(ArmConfig, raw.get("arm", {}), "arm", _Context(source, {}))
+    raw = read_toml(path)
+    return _build(ArmConfig, raw.get("arm", {}), "arm", _Context(str(path), {}))
 
 
 def load_protocol(path: str | Path, overrides: Iterable[str] = ()) -> Protocol:
     """Read, override and validate a protocol file. Raises ProtocolError on any problem."""
-    source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ProtocolError(source, "", f"cannot read: {exc.strerror or exc}") from exc
-    return loads_protocol(text, source=source, overrides=overrides)
+    return loads_protocol(read_text(path), source=str(path), overrides=overrides)
 
 
 def loads_protocol(text: str, *, source: str = "<string>", overrides: Iterable[str] = ()) -> Protocol:

@@ -300,6 +300,10 @@ def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
         load_protocol(_write(tmp_path, "name = \n"))
     with pytest.raises(ProtocolError, match="cannot read"):
         load_protocol(tmp_path / "nope.toml")
+    latin1 = tmp_path / "latin1.toml"
+    latin1.write_bytes('name = "vanne-ré"\n'.encode("latin-1"))  # a file saved by an editor in Latin-1
+    with pytest.raises(ProtocolError, match=r"latin1\.toml: not UTF-8 text: 'utf-8' codec can't decode byte 0xe9"):
+        load_protocol(latin1)
 
 
 def test_defaults_are_filled_in_to_dict() -> None:

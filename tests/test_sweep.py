@@ -81,6 +81,19 @@ def test_bad_specs_are_refused_naming_the_file_the_axis_and_the_value(tmp_path, 
     assert not out.exists()  # nothing written
 
 
+def test_a_spec_or_its_protocol_not_in_utf8_is_refused_by_name(tmp_path) -> None:
+    spec = tmp_path / "s.toml"
+    spec.write_bytes('name = "s"\ndescription = "carte ré"\n'.encode("latin-1"))
+    result = RUNNER.invoke(app, ["sweep", str(spec), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2 and "Traceback" not in result.output, result.output
+    assert f"{spec}: not UTF-8 text" in " ".join(result.output.split())
+    (tmp_path / "p.toml").write_bytes('name = "ré"\n'.encode("latin-1"))
+    spec.write_text('name = "s"\nprotocol = "p.toml"\n[axes]\ntilt_x0_deg = [0.0]\n', encoding="utf-8")
+    with pytest.raises(SpecError, match=r's\.toml: protocol = "p.toml": cannot read .*p\.toml: .utf-8. codec'):
+        load_spec(spec)
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_spec_whose_protocol_is_missing_is_refused(tmp_path) -> None:
     path = tmp_path / "s.toml"
     path.write_text('name = "s"\nprotocol = "nowhere.toml"\n[axes]\ntilt_x0_deg = [0.0]\n', encoding="utf-8")

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from drivers import kinematics as kin
-from protocols.schema import ArmConfig, ProtocolError, load_valve_positions
+from protocols.schema import ArmConfig, load_valve_positions, read_toml
 
 ENTRY_KEYS = ("name", "position_m", "rpy_deg", "taught_utc", "serial", "tool_offset_m", "gripper_yaw_deg")
 HEADER = (
@@ -90,12 +90,7 @@ def read_entries(path: Path) -> list[dict[str, Any]]:
     """The entries of an existing valve positions file (checked as a protocol would load it); [] if none."""
     if not path.exists():
         return []
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProtocolError(str(path), "", f"cannot read: {exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ProtocolError(str(path), "", f"invalid TOML: {exc}") from exc
+    raw = read_toml(path)
     load_valve_positions(raw, source=str(path))
     return [dict(entry) for entry in raw["valve_positions"]]
 

@@ -24,13 +24,12 @@ import difflib
 import hashlib
 import json
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from protocols import schema
-from protocols.schema import Protocol, ProtocolError, loads_protocol
+from protocols.schema import Protocol, ProtocolError, loads_protocol, read_toml
 
 DESIGNS = ("grid", "sobol", "lhs", "random")
 CASE_AXES = ("tilt_x0_deg", "tilt_y0_deg")
@@ -169,12 +168,7 @@ def resolve_spec(arg: str | Path) -> Path:
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and check a spec file; SpecError on any problem (nothing runs before this passes)."""
     source = str(path)
-    try:
-        raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise SpecError(source, "", f"cannot read: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(source, "", f"invalid TOML: {exc}") from None
+    raw = read_toml(path, SpecError)
     for key in raw:
         if key not in SPEC_KEYS:
             close = difflib.get_close_matches(key, SPEC_KEYS, n=1)
@@ -201,8 +195,9 @@ def load_spec(path: str | Path) -> SweepSpec:
     protocol_path = _resolve_protocol(Path(path), given)
     try:
         protocol_text = protocol_path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise SpecError(source, "protocol", f"cannot read {protocol_path}: {exc.strerror or exc}", given) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        why = getattr(exc, "strerror", None) or exc
+        raise SpecError(source, "protocol", f"cannot read {protocol_path}: {why}", given) from None
     axes_raw = raw.get("axes")
     if not isinstance(axes_raw, dict) or not axes_raw:
         raise SpecError(source, "axes", "needs at least one axis ([axes] with key = values)")
