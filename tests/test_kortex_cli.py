@@ -339,7 +339,9 @@ def test_protobuf_4_gives_the_cause_and_kinovas_pins(tmp_path, args):
     assert "pip install --no-deps kortex_api-2.6.0.post3-py3-none-any.whl" in text
 
 
-def test_run_on_an_arm_that_refuses_the_connection_is_one_clear_line(gen3, tmp_path):
+@pytest.mark.parametrize("debug", [False, True], ids=["plain", "debug"])
+def test_run_on_an_arm_that_refuses_the_connection_is_one_clear_line(gen3, tmp_path, debug):
+    """One error line on stdout, no traceback; `--debug` adds the traceback on stderr."""
     from drivers.sim.netft_server import SimNetFTServer
     from runner.cli import app
 
@@ -348,32 +350,16 @@ def test_run_on_an_arm_that_refuses_the_connection_is_one_clear_line(gen3, tmp_p
         done = CliRunner().invoke(app, [
             "run", str(HARDWARE), "--robot", f"127.0.0.1:{port}", "--sensor", "netft", "--netft-host", "127.0.0.1",
             "--netft-port", str(box.port), "--netft-http-port", str(box.http_port), "--out", str(tmp_path / "s"),
-            "--yes", "--limit", "1",
+            "--yes", "--limit", "1", *(["--debug"] if debug else []),
         ])  # fmt: skip
     assert done.exit_code == 1, done.output
-    assert "Traceback" not in done.output
-    errors = [line for line in done.output.splitlines() if line.startswith("error:")]
+    if debug:
+        assert "Traceback" in done.stderr and "ConnectionRefusedError" in done.stderr
+        assert "Traceback" not in done.stdout
+    else:
+        assert "Traceback" not in done.output
+    errors = [line for line in done.stdout.splitlines() if line.startswith("error:")]
     assert errors == [
-        f"error: could not open the devices (hardware/netft): cannot reach the Gen3 at 127.0.0.1:{port}: connection "
-        "refused on the TCP port (is this the arm's address, and has the arm finished booting?)"
-    ]
-
-
-def test_run_debug_adds_the_traceback_of_the_devices_that_did_not_open(gen3, tmp_path):
-    from drivers.sim.netft_server import SimNetFTServer
-    from runner.cli import app
-
-    port = closed_port()
-    with SimNetFTServer("127.0.0.1", 0, http_port=0, rate_hz=1000) as box:
-        done = CliRunner().invoke(app, [
-            "run", str(HARDWARE), "--robot", f"127.0.0.1:{port}", "--sensor", "netft", "--netft-host", "127.0.0.1",
-            "--netft-port", str(box.port), "--netft-http-port", str(box.http_port), "--out", str(tmp_path / "s"),
-            "--yes", "--limit", "1", "--debug",
-        ])  # fmt: skip
-    assert done.exit_code == 1, done.output
-    assert "Traceback" in done.stderr and "ConnectionRefusedError" in done.stderr
-    assert "Traceback" not in done.stdout
-    assert [ln for ln in done.stdout.splitlines() if ln.startswith("error:")] == [
         f"error: could not open the devices (hardware/netft): cannot reach the Gen3 at 127.0.0.1:{port}: connection "
         "refused on the TCP port (is this the arm's address, and has the arm finished booting?)"
     ]
