@@ -31,7 +31,6 @@ from runner.live.feed import TRIAL_TOPIC, WAKE_S, channel_schemas
 INSTALL_HINT = "the live view needs the `live` extra: pip install -e '.[live]' (foxglove-sdk)"
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
-SUBPROTOCOL = "foxglove.sdk.v1"
 DEFAULT_BACKLOG = 1024  # messages per client (the SDK's default)
 
 

@@ -30,6 +30,7 @@ import numpy as np
 from drivers.replay import ReplayDevices, ReplayEnd, replay_devices
 from drivers.wrench import SensorMountFrame
 from protocols import record
+from protocols.schema import Protocol, Trial
 from runner.lab.operator import Answer
 from runner.log.tape import LogRefused, RecordedTrial, read_trial_log
 from runner.trial.phases import ABORTED, FINISHED, TrialSetup, run_trial, sensor_mount, valve_transform
@@ -82,7 +83,6 @@ class ReplayReport:
     replay_ending: str
     truncated: bool
     notes: list[str]
-    sim_s: float  # the replayed span of the trial's clock
     wall_s: float  # what the replay took
     recorder: Recorder | None = None  # the recomputed messages (for --out)
     recorded: RecordedTrial | None = None
@@ -101,20 +101,15 @@ class Recorder:
         self._clock = devices.clock
         self.path = path
         self.by_tick: dict[str, dict[int, dict[str, Any]]] = {t: {} for t in COMPARED_TOPICS}  # topic -> tick -> msg
-        self.phases: dict[int, str] = {}  # tick -> phase
-        self.phase = ""
         self.outcome: dict[str, Any] | None = None
 
     def write(self, topic: str, log_time_ns: int, msg: dict[str, Any]) -> None:
         k = self._clock.tick
         if topic in self.by_tick:
             self.by_tick[topic][k] = msg
-        elif topic == record.JOINT_STATE:
-            self.phases[k] = self.phase
 
     def event(self, log_time_ns: int, t_s: float, kind: str, phase: str, text: str) -> None:
-        if kind == record.EVENT_PHASE:
-            self.phase = phase
+        pass  # events are not compared (a difference's phase is the log's, from its ticks)
 
     def flush(self) -> None:
         pass
@@ -137,13 +132,14 @@ def replay_log(
         raise ValueError(f"tolerance must be a finite number >= 0 rad/s, got {tolerance_rad_s!r}")
     wall0 = time.perf_counter()
     rec = read_trial_log(path)
-    protocol, trial = rec.protocol(tuple(overrides))
-    logged_rate = rec.protocol()[0].controller.rate_hz
+    logged = rec.protocol()
+    protocol, trial = rec.protocol(tuple(overrides)) if overrides else logged
+    logged_rate = logged[0].controller.rate_hz
     if protocol.controller.rate_hz != logged_rate:
         raise rec.refuse(f"controller.rate_hz {protocol.controller.rate_hz}: the measurements were taken at "
                          f"{logged_rate} Hz, and a replay keeps the log's ticks")  # fmt: skip
     tape, notes = rec.tape()
-    t_valve, mount = _valve_and_mount(rec, protocol, trial, notes)
+    t_valve, mount = _valve_and_mount(rec, logged, protocol, trial, notes)
     devices = replay_devices(tape)
     recorder = Recorder(devices, rec.path)
     yes, note = rec.answer()
@@ -167,7 +163,6 @@ def replay_log(
     report.notes = _merged(notes)
     if rec.dropped_ticks:
         report.notes.append(f"{rec.dropped_ticks} incomplete tick(s) at the end left out")
-    report.sim_s = (tape.ticks[-1].t_ns - tape.start_ns) * 1e-9 if tape.ticks else 0.0
     report.wall_s = time.perf_counter() - wall0
     report.recorder, report.recorded = recorder, rec
     return report
@@ -180,13 +175,14 @@ def _merged(notes: list[str]) -> list[str]:
     return ([f"1.0 log: {'; '.join(old)}"] if old else []) + rest
 
 
-def _valve_and_mount(rec: RecordedTrial, protocol, trial, notes: list[str]) -> tuple[np.ndarray, SensorMountFrame]:
+def _valve_and_mount(rec: RecordedTrial, logged: tuple[Protocol, Trial], protocol, trial,
+                     notes: list[str]) -> tuple[np.ndarray, SensorMountFrame]:  # fmt: skip
     """The valve pose and the sensor mount the trial used: as /trial/setup logged them, or (1.0) derived.
 
     Where the log's agree with what today's code derives from the logged protocol, they are derived from the
     protocol replayed (so an override of the valve position or the mount takes effect in a what-if)."""
     logged_pose, logged_mount = rec.valve_and_mount()
-    logged_protocol, logged_trial = rec.protocol()
+    logged_protocol, logged_trial = logged  # rec.protocol(): the protocol as the log recorded it
     derived_pose = valve_transform(logged_trial.valve.position_m, logged_trial.valve.rpy_deg)
     derived_mount = sensor_mount(logged_protocol)
     pose = valve_transform(trial.valve.position_m, trial.valve.rpy_deg)
@@ -255,7 +251,7 @@ def _compare(rec: RecordedTrial, recorder: Recorder, served: int, tol: float, mo
         tolerance_rad_s=tol, ticks_logged=len(ticks), ticks_compared=compared, commands_compared=commands,
         max_command_diff_rad_s=max_diff.get(f"{record.JOINT_COMMAND} qd_rad_s", 0.0), max_diff=max_diff,
         first_difference=first, logged_ending=logged_ending, replay_ending=ending, truncated=rec.truncated,
-        notes=[], sim_s=0.0, wall_s=0.0,
+        notes=[], wall_s=0.0,
     )  # fmt: skip
 
 

@@ -73,11 +73,10 @@ def write_mcap(report: ReplayReport, path: Path) -> Path:
             w = Writer(f, compression=CompressionType.LZ4)
             w.start(profile="", library=f"valve {__version__} replay")
             schema_ids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in rec.schemas.items()}
-            channel_ids, by_topic = {}, {}
+            channel_ids = {}
             for cid, c in rec.channels.items():
                 channel_ids[cid] = w.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0),
                                                       dict(c.metadata))  # fmt: skip
-                by_topic[c.topic] = c
             replay_channels = {}
             for topic in COMPARED_TOPICS:
                 t = record.TOPICS[topic]
