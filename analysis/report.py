@@ -111,9 +111,10 @@ def analyze_paths(
     params = dict(threshold_nm=threshold_nm, window=window, settled_fraction=settled_fraction,
                   hold_s=hold_s, filter_hz=filter_hz)  # fmt: skip
     jobs = _default_jobs() if jobs is None else max(1, jobs)
-    pool = ProcessPoolExecutor(max_workers=jobs) if jobs > 1 and len(files) > 1 else None
     if executor is not None:
         pool = executor
+    else:
+        pool = ProcessPoolExecutor(max_workers=jobs) if jobs > 1 and len(files) > 1 else None
     try:
         outcomes = pool.map(_analyze_one, files, [params] * len(files)) if pool else (
             _analyze_one(f, params) for f in files
