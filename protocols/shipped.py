@@ -40,16 +40,13 @@ def resolve_protocol(arg: str | Path) -> Path:
     path = Path(arg)
     if path.is_file():
         return path
-    known = shipped_protocols()
     text = str(arg)
     if path.exists():
         reason = "is not a file"
     else:
-        if path.name == text:  # a bare name, not a path that is missing
-            stem = text.removesuffix(".toml")
-            for p in known:
-                if p.name == stem:
-                    return p.path
+        shipped = _HOME / f"{text.removesuffix('.toml')}.toml"
+        if path.name == text and shipped.is_file():  # a bare name, not a path that is missing
+            return shipped
         reason = "no such file, and no shipped protocol of that name"
-    names = ", ".join(p.name for p in known) or "none"
+    names = ", ".join(p.stem for p in sorted(_HOME.glob("*.toml"), key=lambda p: p.stem)) or "none"
     raise ProtocolError(text, "", f"{reason} (shipped protocols: {names}; `valve protocols` describes them)")

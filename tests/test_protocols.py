@@ -65,6 +65,27 @@ def test_shipped_protocols_load(path: Path) -> None:
     json.loads(protocol.to_json())  # serialisable
 
 
+def test_a_protocol_argument_is_a_file_or_a_shipped_name(tmp_path: Path, monkeypatch) -> None:
+    from protocols.shipped import resolve_protocol, shipped_protocols
+
+    monkeypatch.chdir(tmp_path)  # not the repository: names resolve to the package's own files
+    assert resolve_protocol("paper-table1").resolve() == TABLE1.resolve()
+    assert resolve_protocol("paper-table1.toml").resolve() == TABLE1.resolve()
+    own = tmp_path / "paper-table1.toml"
+    own.write_text(MINIMAL, encoding="utf-8")
+    assert resolve_protocol("paper-table1.toml") == Path("paper-table1.toml")  # a file here wins over the name
+    names = [p.name for p in shipped_protocols()]
+    assert {"paper-hardware", "paper-table1"} <= set(names) and names == sorted(names)
+    with pytest.raises(ProtocolError, match=r"^nope: no such file, and no shipped protocol of that name \(shipped "
+                                            rf"protocols: {', '.join(names)}; `valve protocols` describes them\)$"):
+        resolve_protocol("nope")
+    with pytest.raises(ProtocolError, match=r"^sub/paper-table1: no such file"):
+        resolve_protocol("sub/paper-table1")  # a path that is missing is not looked up by its name
+    (tmp_path / "adir").mkdir()
+    with pytest.raises(ProtocolError, match=r"^adir: is not a file"):
+        resolve_protocol("adir")
+
+
 def test_paper_hardware_grid() -> None:
     protocol = load_protocol(HARDWARE)
     trials = protocol.trials()

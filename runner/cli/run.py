@@ -490,10 +490,11 @@ def protocols() -> None:
     table = Table(title="Shipped protocols (PROTOCOL may be the name)", title_justify="left")
     table.add_column("name", no_wrap=True)
     table.add_column("description")
-    for p in shipped_protocols():
+    shipped = shipped_protocols()
+    for p in shipped:
         table.add_row(escape(p.name), escape(p.description))
     console.print(table)
-    if shipped := shipped_protocols():
+    if shipped:
         console.print(f"in {escape(str(shipped[0].path.parent))}", highlight=False, soft_wrap=True)
 
 
