@@ -50,6 +50,7 @@ from drivers.clock import MonotonicClock, SimClock
 from protocols import record
 from protocols.schema import Protocol, Trial, load_protocol
 from runner import __version__
+from runner.durable import fsync_dir, write_atomic
 from runner.lab.devices import Rig, RigNotReady, RigSpec, SimRig, TrialDevices, build_sim
 from runner.lab.interrupt import NoInterrupts, die_with_parent, ignore_in_worker, pid_alive
 from runner.lab.journal import (
@@ -129,21 +130,7 @@ def trial_meta(protocol: Protocol, trial: Trial, driver: str, **extra: object) -
 
 def _write_atomic(path: Path, text: str) -> None:
     """Whole or not at all: a crash never leaves a half-written session.json."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    write_atomic(path, lambda f: f.write(text.encode("utf-8")))
 
 
 _LOCK_WAIT_S = 5.0  # how long to wait for another valve process that is taking the lock right now
@@ -230,7 +217,7 @@ class SessionLock:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a file nobody else has opened
             os.replace(tmp, self.path)
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
         except BaseException:
             os.close(fd)
             tmp.unlink(missing_ok=True)
@@ -528,7 +515,7 @@ def move_aside(directory: Path, trial_id: str) -> list[tuple[str, str]]:
         os.rename(src, dst)  # the session lock keeps anyone else from taking dst meanwhile
         moved.append((src.name, dst.name))
     if moved:
-        _fsync_dir(directory)
+        fsync_dir(directory)
     return moved
 
 

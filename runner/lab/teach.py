@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import tomllib
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -28,6 +26,7 @@ import numpy as np
 
 from drivers import kinematics as kin
 from protocols.schema import ArmConfig, load_valve_positions, read_toml
+from runner.durable import write_atomic
 
 ENTRY_KEYS = ("name", "position_m", "rpy_deg", "taught_utc", "serial", "tool_offset_m", "gripper_yaw_deg")
 HEADER = (
@@ -140,13 +139,4 @@ def write_entries(path: Path, entries: list[dict[str, Any]]) -> None:
     """Write the file whole, checked as a protocol would load it, via a temporary file in the same folder."""
     text = render(entries, path.name)
     load_valve_positions(tomllib.loads(text), source=str(path))  # never write a file a protocol would refuse
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, lambda f: f.write(text.encode("utf-8")))

@@ -12,7 +12,6 @@ kept. The source is never modified or removed; a failed write (a full disk) leav
 
 from __future__ import annotations
 
-import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ from mcap.writer import CompressionType, Writer
 
 from protocols import record
 from runner import __version__
+from runner.durable import write_atomic
 from runner.lab.journal import utc_now
 
 
@@ -136,21 +136,9 @@ def _check_version(path: Path, trial: dict[str, str]) -> None:
 
 
 def _write(records: list[object], rec: Recovery) -> None:
-    """Into OUTPUT.part, renamed when whole; the .part goes on any failure (a full disk fails in a write or
-    in the close's flush)."""
-    tmp = rec.output.with_name(rec.output.name + ".part")
-    f = open(tmp, "xb")  # noqa: SIM115 (closed below, before the rename or the unlink)
-    try:
-        try:
-            _write_records(f, records, rec)
-            f.flush()
-            os.fsync(f.fileno())
-        finally:
-            f.close()
-        os.replace(tmp, rec.output)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Into OUTPUT whole or not at all (runner.durable.write_atomic: a full disk fails in a write or in the
+    close's flush, and the temporary file goes)."""
+    write_atomic(rec.output, lambda f: _write_records(f, records, rec))
 
 
 def _write_records(f: BinaryIO, records: list[object], rec: Recovery) -> None:

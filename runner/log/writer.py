@@ -63,6 +63,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC
 
 from protocols import record
 from runner import __version__
+from runner.durable import fsync_dir
 
 _log = logging.getLogger(__name__)
 
@@ -118,17 +119,6 @@ def _trial_metadata(trial_meta: dict[str, object]) -> dict[str, str]:
         )
     meta.setdefault("software_version", __version__)
     return meta
-
-
-def _fsync_dir(directory: Path) -> None:
-    """Make a rename durable (POSIX; elsewhere a directory cannot be opened for fsync)."""
-    if os.name != "posix":
-        return
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _library() -> str:
@@ -532,7 +522,7 @@ class TrialLog(_TrialLogBase):
         finally:
             self._file.close()
         os.replace(self.part_path, self.path)
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
         self._result = self.path
         return self.path
 
@@ -806,7 +796,7 @@ def _writer_main() -> None:
         os.fsync(f.fileno())
         f.close()
         os.replace(part, path)
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
     except Exception as exc:
         error(exc)
         return

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from runner.lab.session import _fsync_dir
+from runner.durable import write_atomic
 
 from .metrics import ROW_METRICS
 from .spec import SweepSpec
@@ -73,21 +72,10 @@ def table(rows: list[dict[str, Any]], schema: pa.Schema) -> pa.Table:
     return pa.table(columns, schema=schema)
 
 
-def write_atomic_bytes(path: Path, write) -> None:
-    """`write(file)` into path.tmp, fsync, rename over path, fsync the directory."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
 def write_part(directory: Path, batch: int, part: pa.Table) -> Path:
     path = part_path(directory, batch)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic_bytes(path, lambda f: pq.write_table(part, f))
+    write_atomic(path, lambda f: pq.write_table(part, f))
     return path
 
 
@@ -115,13 +103,13 @@ def assemble(directory: Path, plan: list[tuple[int, int, int]], schema: pa.Schem
     expected = list(range(plan[-1][2])) if plan else []
     if conditions != expected:
         raise ResultsError(f"{directory}: the parts do not hold each condition exactly once")
-    write_atomic_bytes(Path(directory) / RESULTS_FILE, lambda f: pq.write_table(result, f))
+    write_atomic(Path(directory) / RESULTS_FILE, lambda f: pq.write_table(result, f))
     return result
 
 
 def write_sweep_json(directory: Path, data: dict[str, Any]) -> None:
     text = json.dumps(data, indent=2, sort_keys=True, default=_plain, allow_nan=False) + "\n"
-    write_atomic_bytes(Path(directory) / SWEEP_FILE, lambda f: f.write(text.encode("utf-8")))
+    write_atomic(Path(directory) / SWEEP_FILE, lambda f: f.write(text.encode("utf-8")))
 
 
 def _plain(value: Any) -> Any:
