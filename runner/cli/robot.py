@@ -31,7 +31,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from runner.cli.ui import DEBUG as _DEBUG
-from runner.cli.ui import console, moved, print_traceback
+from runner.cli.ui import console, error, error_with_hint, moved, print_traceback
 
 if TYPE_CHECKING:
     from drivers.kortex import KortexArm, KortexStatus
@@ -49,7 +49,7 @@ _FEEDBACK_AGE_S = 2.0
 
 
 def _fail(exc: Exception) -> NoReturn:
-    console.print(f"[red]error:[/] {escape(str(exc))}", soft_wrap=True, highlight=False)
+    error(escape(str(exc)))
     raise typer.Exit(1)
 
 
@@ -58,10 +58,7 @@ def _say_failure(host: str, exc: BaseException) -> None:
     from drivers.kortex import KortexApiMissingError, KortexError
 
     if isinstance(exc, KortexApiMissingError):
-        first, _, hint = str(exc).partition("\n")
-        console.print(f"[red]error:[/] {escape(first)}", soft_wrap=True, highlight=False)
-        if hint:
-            console.print(escape(hint), soft_wrap=True, highlight=False)
+        error_with_hint(str(exc))
         return
     text = " ".join(str(exc).split()) or type(exc).__name__
     if isinstance(exc, ValueError) and not isinstance(exc, KortexError):
@@ -70,7 +67,7 @@ def _say_failure(host: str, exc: BaseException) -> None:
         text = f"the Gen3 at {host}: {type(exc).__name__}: {text} (`--debug` shows where)"
     elif host not in text:
         text = f"the Gen3 at {host}: {text}"
-    console.print(f"[red]error:[/] {escape(text)}", soft_wrap=True, highlight=False)
+    error(escape(text))
 
 
 @contextlib.contextmanager

@@ -39,7 +39,7 @@ from runner.cli.live import (
     open_view,
     plan_estimates,
 )
-from runner.cli.ui import DEBUG, DebugTracebacks, console, error, set_debug, traceback_if_debug
+from runner.cli.ui import DEBUG, DebugTracebacks, console, error, error_with_hint, set_debug, traceback_if_debug
 from runner.lab.devices import RigError, RigSpec, open_rig, preflight
 from runner.lab.interrupt import Interrupts
 from runner.lab.journal import ANSWER, SESSION_STOPPED
@@ -478,10 +478,7 @@ def checked_kortex_install() -> None:
         preflight_kortex()
     except Exception as exc:  # KortexApiMissingError (why, then the install steps) or KortexCredentialsError
         traceback_if_debug(exc)
-        first, _, hint = str(exc).partition("\n")
-        error(escape(f"the hardware run cannot start: {first}"))
-        if hint:
-            console.print(escape(hint), soft_wrap=True, highlight=False)
+        error_with_hint(f"the hardware run cannot start: {exc}")
         raise typer.Exit(EXIT_BAD_INPUT) from None
 
 

@@ -54,6 +54,15 @@ def error(message: str) -> None:
     console.print(f"[red]error:[/] {message}", soft_wrap=True, highlight=False)
 
 
+def error_with_hint(text: str) -> None:
+    """`text`'s first line as an error line, the rest (e.g. the install steps of a missing kortex_api) after it;
+    plain text, escaped here."""
+    first, _, hint = text.partition("\n")
+    error(escape(first))
+    if hint:
+        console.print(escape(hint), soft_wrap=True, highlight=False)
+
+
 def moved(old: str, new: str, command: Callable[..., Any]) -> Callable[..., Any]:
     """`command` under its old spelling: says where it went (on stderr), then runs it unchanged.
 
