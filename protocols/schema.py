@@ -596,12 +596,19 @@ def load_valve_positions(
     return tuple(valves)
 
 
-def _build_case(table: Mapping[str, Any], index: int, ctx: _Context) -> Case:
+def _build_case(table: Mapping[str, Any], index: int, ctx: _Context, *, resolved: bool = False) -> Case:
+    """One [[cases]] table. `resolved` (a protocol's `to_dict`, e.g. a log's): a case that gives both its tilts
+    and its (n1, n2), as to_dict writes it, keeps all four values as they are (checked as each is)."""
     prefix = f"cases[{index}]"
     _check_keys(table, _CASE_KEYS, prefix, ctx)
     name = table.get("name", f"case{index + 1:02d}")
     name = _coerce(name, "str", 0, f"{prefix}.name", ctx)
     _check_rules(name, [_SAFE], f"{prefix}.name", ctx)
+    if resolved and all(k in table for k in _CASE_KEYS):
+        values = {k: _coerce(table[k], "float", 0, f"{prefix}.{k}", ctx) for k in _CASE_KEYS[1:]}
+        for k, v in values.items():
+            _check_rules(v, [_N if k.startswith("n") else _TILT], f"{prefix}.{k}", ctx)
+        return Case(name, values["tilt_x0_deg"], values["tilt_y0_deg"], values["n1_0"], values["n2_0"])
     has_n = [k for k in ("n1_0", "n2_0") if k in table]
     has_tilt = [k for k in ("tilt_x0_deg", "tilt_y0_deg") if k in table]
     if has_n and has_tilt:
@@ -640,8 +647,8 @@ def _build_grid(raw: object, ctx: _Context) -> list[Case]:
     return [Case.from_tilt(f"tx{_signed(tx)}_ty{_signed(ty)}", tx, ty) for tx in xs for ty in ys]
 
 
-def _build_cases(raw: Mapping[str, Any], ctx: _Context) -> tuple[Case, ...]:
-    cases = [_build_case(t, i, ctx) for i, t in enumerate(_array_of_tables(raw, "cases", ctx))]
+def _build_cases(raw: Mapping[str, Any], ctx: _Context, *, resolved: bool = False) -> tuple[Case, ...]:
+    cases = [_build_case(t, i, ctx, resolved=resolved) for i, t in enumerate(_array_of_tables(raw, "cases", ctx))]
     if "grid" in raw:
         cases += _build_grid(raw["grid"], ctx)
     if not cases:
@@ -689,7 +696,7 @@ def _check_consistency(p: Protocol, ctx: _Context) -> None:
 
 
 def _build_protocol(
-    raw: Mapping[str, Any], ctx: _Context, overrides: tuple[str, ...], cases: tuple[Case, ...] | None = None
+    raw: Mapping[str, Any], ctx: _Context, overrides: tuple[str, ...], *, resolved: bool = False
 ) -> Protocol:
     header = _build(_Header, raw, "", ctx, extra_keys=sorted(_TOP_TABLES))
     arm = _build(ArmConfig, raw.get("arm", {}), "arm", ctx)  # before the valve positions, which may check it
@@ -704,7 +711,7 @@ def _build_protocol(
         sensor=_build(SensorMount, raw.get("sensor", {}), "sensor", ctx),
         sim=_build(SimConfig, raw.get("sim", {}), "sim", ctx),
         valve_positions=_build_valves(raw, ctx, arm),
-        cases=_build_cases(raw, ctx) if cases is None else cases,
+        cases=_build_cases(raw, ctx, resolved=resolved),
         source=ctx.source,
         overrides=overrides,
     )
@@ -728,17 +735,4 @@ def protocol_from_dict(data: Mapping[str, Any], *, source: str, overrides: Itera
     overrides = tuple(overrides)
     for given in overrides:
         _apply_override(raw, given, ctx)
-    built: list[Case] = []
-    for i, table in enumerate(_array_of_tables(raw, "cases", ctx)):
-        if all(k in table for k in _CASE_KEYS):  # the resolved form: every value kept exactly
-            _check_keys(table, _CASE_KEYS, f"cases[{i}]", ctx)
-            name = _coerce(table["name"], "str", 0, f"cases[{i}].name", ctx)
-            values = [_coerce(table[k], "float", 0, f"cases[{i}].{k}", ctx) for k in _CASE_KEYS[1:]]
-            n1_0, n2_0, tilt_x0_deg, tilt_y0_deg = values
-            built.append(Case(name, tilt_x0_deg, tilt_y0_deg, n1_0, n2_0))
-        else:
-            built.append(_build_case(table, i, ctx))
-    if not built:
-        raise ctx.fail("cases", "no cases")
-    _check_unique([c.name for c in built], "cases", ctx)
-    return _build_protocol({k: v for k, v in raw.items() if k != "cases"}, ctx, overrides, tuple(built))
+    return _build_protocol(raw, ctx, overrides, resolved=True)

@@ -420,6 +420,13 @@ def test_protocols_round_trip_through_their_logged_json() -> None:
         assert q.sha256() == p.sha256() and q.trials() == p.trials(), path
     with pytest.raises(ProtocolError, match=r"controller\.beta = -1.0: must be > 0"):
         protocol_from_dict(json.loads(p.to_json()), source="log", overrides=["controller.beta=-1"])
+    resolved = json.loads(p.to_json())  # its cases in the resolved form (tilts and n), checked as a file's are
+    resolved["cases"][0]["name"] = "../x"
+    with pytest.raises(ProtocolError, match=r"cases\[0\]\.name = \"\.\./x\""):
+        protocol_from_dict(resolved, source="log")
+    resolved["cases"][0].update(name="ok", tilt_x0_deg=60.0)
+    with pytest.raises(ProtocolError, match=r"cases\[0\]\.tilt_x0_deg = 60\.0: must be in \[-45, 45\]"):
+        protocol_from_dict(resolved, source="log")
 
 
 def test_the_replay_drivers_are_an_arm_and_a_sensor_on_the_recorded_clock(tmp_path: Path) -> None:
