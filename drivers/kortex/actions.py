@@ -22,7 +22,7 @@ import numpy as np
 
 from drivers.base import N_JOINTS
 from drivers.kortex.convert import _as_joint_vector, _deg_wrapped, check_position_limits, check_speed_caps
-from drivers.kortex.errors import KortexActionError, KortexError, KortexFaultError
+from drivers.kortex.errors import KortexActionError, KortexError, KortexFaultError, enum_name
 from drivers.kortex.exits import _deferred_signals
 
 if TYPE_CHECKING:
@@ -128,7 +128,7 @@ class LabActions:
         if event != base_pb2.ACTION_END:
             because = f": {self._sub_code_name(details)}" if details else ""
             raise KortexActionError(
-                f"{what} was aborted by the Gen3 at {self.host} ({_enum(base_pb2.ActionEvent, event)}{because})"
+                f"{what} was aborted by the Gen3 at {self.host} ({enum_name(base_pb2.ActionEvent, event)}{because})"
             )
         self.read_state()  # keep the unwrapping of continuous joints current after a long move
 
@@ -145,9 +145,7 @@ class LabActions:
             self._commanded = True
             self._leave_low_level()
             self._reset_faults()
-            with self._state_lock:
-                if isinstance(self._error, KortexFaultError):
-                    self._error = None
+            self._forget_fault()
             status = self.status()
             if status.in_fault:
                 raise KortexFaultError(
@@ -177,12 +175,16 @@ class LabActions:
             if before.in_fault or active == common_pb2.ARMSTATE_IN_FAULT:
                 self._reset_faults()
                 steps += ["ApplyEmergencyStop() ×2", "ClearFaults()", "waited for the base to settle"]
-            with self._state_lock:
-                if isinstance(self._error, KortexFaultError):
-                    self._error = None
+            self._forget_fault()
             after = self.status()
             log.info("recovered the Gen3 at %s: %s", self.host, ", ".join(steps))
             return KortexRecovery(before, after, tuple(steps))
+
+    def _forget_fault(self) -> None:
+        """The latched fault is history once the faults were cleared (a link error stays)."""
+        with self._state_lock:
+            if isinstance(self._error, KortexFaultError):
+                self._error = None
 
     def _reset_faults(self) -> None:
         """ros2_kortex's fault reset: single-level servoing, ApplyEmergencyStop twice, ClearFaults; then settle."""
@@ -269,8 +271,3 @@ class LabActions:
         return str(self._rpc(self._link.device_config, "GetSerialNumber").serial_number).strip("\x00 ")
 
 
-def _enum(enum: Any, value: int) -> str:
-    try:
-        return str(enum.Name(value))
-    except ValueError:
-        return str(value)

@@ -40,6 +40,7 @@ from drivers.kortex.errors import (
     KortexNotReadyError,
     KortexRpcError,
     KortexWatchdogError,
+    enum_name,
     rpc_error,
 )
 from drivers.kortex.exits import _EXIT_GUARD, _deferred_signals
@@ -363,8 +364,8 @@ class KortexArm(LabActions):
         fb, t_ns = self._feedback()
         faults = fault_summary(fb, common_pb2.ARMSTATE_IN_FAULT)
         return KortexStatus(
-            active_state=_enum_name(common_pb2.ArmState, active),
-            servoing_mode=_enum_name(base_pb2.ServoingMode, servoing),
+            active_state=enum_name(common_pb2.ArmState, active),
+            servoing_mode=enum_name(base_pb2.ServoingMode, servoing),
             in_fault=bool(faults) or active == common_pb2.ARMSTATE_IN_FAULT,
             ready=active == common_pb2.ARMSTATE_SERVOING_READY and not faults,
             faults=faults,
@@ -582,7 +583,7 @@ class KortexArm(LabActions):
             )
         if active != common_pb2.ARMSTATE_SERVOING_READY:
             raise KortexNotReadyError(
-                f"{why}: the Gen3 at {self.host} is {_enum_name(common_pb2.ArmState, active)}, not "
+                f"{why}: the Gen3 at {self.host} is {enum_name(common_pb2.ArmState, active)}, not "
                 f"ARMSTATE_SERVOING_READY (see `valve robot check --host {self.host}`)"
             )
 
@@ -622,7 +623,7 @@ class KortexArm(LabActions):
         return rpc_error(self.host, call, exc, self._api.Errors_pb2, timeout_ms)
 
     def _sub_code_name(self, sub_code: int) -> str:
-        return _enum_name(self._api.Errors_pb2.SubErrorCodes, sub_code)
+        return enum_name(self._api.Errors_pb2.SubErrorCodes, sub_code)
 
     def _stop_base(self, *, critical: bool = False) -> None:
         """Base.Stop(); refused with ROBOT_NOT_MOVING means nothing moves, which is what Stop() is for."""
@@ -669,13 +670,6 @@ class KortexArm(LabActions):
             if kind == "position" and old.kind == "position" and old.armed:
                 interval = min(max(now - old.t_s, 1.0 / self._rate_hz()), self.config.watchdog_s)
             self._cmd = _Command(kind, value.copy(), old.seq + 1, now, interval, armed=True)
-
-
-def _enum_name(enum: Any, value: int) -> str:
-    try:
-        return enum.Name(value)
-    except ValueError:
-        return str(value)
 
 
 def _tool_pose(fb: Any) -> tuple[float, float, float, float, float, float] | None:

@@ -127,7 +127,8 @@ def kortex_codes(exc: BaseException) -> tuple[int, int] | None:
     return None
 
 
-def _name(enum: Any, value: int) -> str:
+def enum_name(enum: Any, value: int) -> str:
+    """A protobuf enum value's name (ArmState, SubErrorCodes, ...), or its number when the enum does not know it."""
     try:
         return str(enum.Name(value))
     except (AttributeError, ValueError):
@@ -139,8 +140,8 @@ def describe(exc: BaseException, errors_pb2: Any = None) -> str:
     codes = kortex_codes(exc)
     if codes is not None:
         code, sub = codes
-        code_name = _name(getattr(errors_pb2, "ErrorCodes", None), code)
-        sub_name = _name(getattr(errors_pb2, "SubErrorCodes", None), sub)
+        code_name = enum_name(getattr(errors_pb2, "ErrorCodes", None), code)
+        sub_name = enum_name(getattr(errors_pb2, "SubErrorCodes", None), sub)
         text = str(getattr(exc, "description", "") or "").strip()
         return f"{code_name}/{sub_name} ({code}/{sub})" + (f": {text}" if text else "")
     if isinstance(exc, TimeoutError):
