@@ -53,10 +53,8 @@ class ToolTransform:
 
 def valve_pose(q_rad: np.ndarray, tool: ToolTransform) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """(position_m, rpy_deg) of the valve the gripper holds, aligned, at joint angles q."""
-    t_tool = kin.forward_kinematics(q_rad, tool.offset_m)
-    yaw = math.radians(tool.yaw_deg)
-    c, s = math.cos(yaw), math.sin(yaw)
-    t_valve = t_tool @ kin.transform(np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]), [0.0, 0.0, 0.0])
+    # the valve frame is the gripper's turned back by the mount's yaw: T_V^R = FK(q)·T_G^E(offset, −yaw)
+    t_valve = kin.gripper_pose(q_rad, kin.gripper_transform(tool.offset_m, -math.radians(tool.yaw_deg)))
     rpy = kin.rpy_from_rotation(t_valve[:3, :3])
     return tuple(float(v) for v in t_valve[:3, 3]), tuple(math.degrees(a) for a in rpy)
 
