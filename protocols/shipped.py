@@ -9,7 +9,7 @@ from pathlib import Path
 
 from protocols.schema import ProtocolError
 
-__all__ = ["ShippedProtocol", "resolve_protocol", "shipped_protocols"]
+__all__ = ["ShippedProtocol", "resolve_protocol", "shipped_path", "shipped_protocols"]
 
 _HOME = Path(__file__).resolve().parent  # the package's own directory: setuptools ships protocols/*.toml in it
 
@@ -33,6 +33,15 @@ def shipped_protocols() -> list[ShippedProtocol]:
     return out
 
 
+def shipped_path(name: str, folder: Path = _HOME) -> Path | None:
+    """The shipped file `name` (``paper-table1`` or ``paper-table1.toml``) in the package's `folder`; None when
+    `name` is a path rather than a bare name, or nothing of that name is shipped."""
+    if Path(name).name != name:
+        return None
+    path = folder / f"{name.removesuffix('.toml')}.toml"
+    return path if path.is_file() else None
+
+
 def resolve_protocol(arg: str | Path) -> Path:
     """``arg`` when it is a file; else the shipped protocol of that name (``paper-table1`` or ``paper-table1.toml``).
 
@@ -44,8 +53,8 @@ def resolve_protocol(arg: str | Path) -> Path:
     if path.exists():
         reason = "is not a file"
     else:
-        shipped = _HOME / f"{text.removesuffix('.toml')}.toml"
-        if path.name == text and shipped.is_file():  # a bare name, not a path that is missing
+        shipped = shipped_path(text)  # a bare name, not a path that is missing
+        if shipped is not None:
             return shipped
         reason = "no such file, and no shipped protocol of that name"
     names = ", ".join(p.stem for p in sorted(_HOME.glob("*.toml"), key=lambda p: p.stem)) or "none"

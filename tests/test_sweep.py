@@ -94,6 +94,18 @@ def test_a_spec_or_its_protocol_not_in_utf8_is_refused_by_name(tmp_path) -> None
     assert not (tmp_path / "out").exists()
 
 
+def test_a_spec_names_its_protocol_beside_it_or_shipped_never_from_the_working_directory(tmp_path, monkeypatch) -> None:
+    (tmp_path / "specs").mkdir()
+    spec = tmp_path / "specs" / "s.toml"
+    spec.write_text('name = "s"\nprotocol = "paper-table1.toml"\n[axes]\n"controller.beta" = [0.3]\n', encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper-table1.toml").write_text("not = [a protocol", encoding="utf-8")  # a decoy where valve runs
+    assert Path(load_spec(spec).protocol_source).resolve() == (ROOT / "protocols" / "paper-table1.toml").resolve()
+    beside = tmp_path / "specs" / "paper-table1.toml"
+    beside.write_text((ROOT / "protocols" / "paper-table1.toml").read_text(encoding="utf-8"), encoding="utf-8")
+    assert Path(load_spec(spec).protocol_source) == beside  # a file beside the spec comes first
+
+
 def test_a_spec_whose_protocol_is_missing_is_refused(tmp_path) -> None:
     path = tmp_path / "s.toml"
     path.write_text('name = "s"\nprotocol = "nowhere.toml"\n[axes]\ntilt_x0_deg = [0.0]\n', encoding="utf-8")

@@ -30,6 +30,7 @@ from typing import Any
 
 from protocols import schema
 from protocols.schema import Protocol, ProtocolError, loads_protocol, read_toml
+from protocols.shipped import shipped_path
 
 DESIGNS = ("grid", "sobol", "lhs", "random")
 CASE_AXES = ("tilt_x0_deg", "tilt_y0_deg")
@@ -142,15 +143,10 @@ def override(key: str, value: object) -> str:
 
 def _resolve_protocol(spec_path: Path, given: str) -> Path:
     """The protocol a spec names: a path relative to the spec file, else a shipped protocol's name."""
-    from protocols.shipped import resolve_protocol
-
     path = Path(given) if Path(given).is_absolute() else spec_path.parent / given
-    if path.is_file() or "/" in given:
+    if path.is_file():
         return path
-    try:
-        return resolve_protocol(given)
-    except ProtocolError:
-        return path  # reported as unreadable, with the path tried
+    return shipped_path(given) or path  # else reported as unreadable, with the path tried
 
 
 SHIPPED_SPECS = Path(schema.__file__).resolve().parent / "sweeps"
@@ -159,10 +155,9 @@ SHIPPED_SPECS = Path(schema.__file__).resolve().parent / "sweeps"
 def resolve_spec(arg: str | Path) -> Path:
     """SPEC as given when it is a file; else the shipped sweep spec of that name (protocols/sweeps/NAME.toml)."""
     path = Path(arg)
-    if path.is_file() or path.name != str(arg):
+    if path.is_file():
         return path
-    shipped = SHIPPED_SPECS / f"{str(arg).removesuffix('.toml')}.toml"
-    return shipped if shipped.is_file() else path
+    return shipped_path(str(arg), SHIPPED_SPECS) or path
 
 
 def load_spec(path: str | Path) -> SweepSpec:
