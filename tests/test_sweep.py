@@ -3,6 +3,7 @@ resume after a kill, and the rows against `valve analyze` of the same condition'
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -195,6 +196,47 @@ def test_the_batch_engine_reproduces_the_dry_run_condition_by_condition(agreemen
     assert {"converged", "not_converged", "tripped"} <= outcomes  # the conditions reach every kind of end
 
 
+def test_the_compiled_ticks_agree_with_the_numpy_ticks(agreement) -> None:
+    """The same 24 conditions through the numpy twins (kernel="numpy"): the same ends and trajectories to
+    rounding. (The fixture's batch run took the compiled ticks where numba is installed, as a sweep does.)"""
+    pytest.importorskip("numba", reason="the fast extra (numba) is not installed")
+    conds, compiled, _ = agreement
+    numpy_ticks = engine.run_batch([(c.protocol, c.trial) for c in conds], record=True, kernel="numpy")
+    worst = 0.0
+    for c, ra, rb, ta, tb in zip(conds, compiled.rows, numpy_ticks.rows, compiled.traces, numpy_ticks.traces,
+                                 strict=True):  # fmt: skip
+        assert (ra["outcome"], ra["reason"], ra["convergence_time_s"]) == pytest.approx(
+            (rb["outcome"], rb["reason"], rb["convergence_time_s"]), nan_ok=True), c.values
+        assert np.array_equal(ta["t_s"], tb["t_s"]), c.values
+        for f in engine.TRACE_FIELDS:
+            scale = max(1.0, float(np.max(np.abs(tb[f])))) if len(tb[f]) else 1.0
+            worst = max(worst, np.max(np.abs(ta[f] - tb[f]), initial=0.0) / scale)
+        for k in ("end_n", "end_tilt_deg", "peak_torque_xy_nm", "peak_correction_rate_deg_s"):
+            assert ra[k] == pytest.approx(rb[k], rel=1e-9, abs=1e-12, nan_ok=True), (k, c.values)
+    assert worst <= 1e-9
+
+
+def test_a_command_the_scalar_checks_let_through_finishes_its_tick_as_in_the_kernel(tmp_path, monkeypatch) -> None:
+    """The compiled tick sends a command its cheap tests flag to the scalar checks; when those let it through,
+    the tick finishes from Python. Flag every command (a 0.001° correction limit) and let all through: the
+    trajectories are those of a run whose commands are never flagged, bit for bit."""
+    pytest.importorskip("numba", reason="the fast extra (numba) is not installed")
+    body = '[axes]\ntilt_y0_deg = [-6.0, 3.0]\n"controller.admittance" = ["constant", "rate-limited"]\n'
+    spec = load_spec(_spec(tmp_path, body))
+    items = [(c.protocol, c.trial) for c in design.conditions(spec)]
+    plain = engine.run_batch(items, record=True, kernel="numba")
+    calls = []
+    monkeypatch.setattr(engine, "_command_checks", lambda *a: calls.append(a[0]) or ("", ""))
+    flagged = [(dataclasses.replace(p, safety=dataclasses.replace(p.safety, max_correction_deg=0.001)), t)
+               for p, t in items]  # fmt: skip
+    cleared = engine.run_batch(flagged, record=True, kernel="numba")
+    assert len(calls) > 100 * len(items)  # every correction tick but each first went through Python
+    for ra, rb, ta, tb in zip(plain.rows, cleared.rows, plain.traces, cleared.traces, strict=True):
+        assert ra["outcome"] == rb["outcome"] != "tripped"
+        for f in engine.TRACE_FIELDS:
+            assert np.array_equal(ta[f], tb[f]), f
+
+
 def test_the_sweep_row_is_what_valve_analyze_says_of_the_condition_s_log(tmp_path) -> None:
     from analysis import load_log
     from analysis.metrics import analyze_trial
@@ -333,6 +375,16 @@ def test_ctrl_c_keeps_the_finished_batches_and_says_how_to_resume(small, tmp_pat
     assert _table(whole).equals(_table(out))
 
 
+def test_without_the_fast_extra_a_sweep_runs_numpy_ticks_and_says_how_to_install_it(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(engine, "kernel_available", lambda: False)
+    spec = _spec(tmp_path, '[axes]\ntilt_y0_deg = [-6.0, 3.0]\n', name="plain")
+    result = RUNNER.invoke(app, ["sweep", str(spec), "--out", str(tmp_path / "out"), "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    assert "(engine batch, numpy ticks)" in text and "pip install -e '.[fast]' (numba)" in text, text
+    assert results.read_sweep_json(tmp_path / "out")["kernel"] == "numpy"
+
+
 def test_the_summary_says_when_a_long_axis_shows_only_some_of_its_values(tmp_path) -> None:
     """A 41-value axis is shown by five of its values: the summary says so, and what it shows is those values'
     own share converged (the ends and the middle of a synthetic table where only the middle converges)."""
@@ -356,5 +408,6 @@ def test_a_sweep_worker_runs_a_batch_without_pandas_scipy_signal_or_matplotlib()
     """A batch's worker needs the engine, the design and the row metrics only: the libraries of the offline
     analysis and the report (pandas, scipy.signal, matplotlib; seconds of import on a slow host) stay out."""
     code = ("import sys\nfrom runner.studies.sweep import design, engine, executor, metrics\n"
+            "if engine.kernel_available(): from runner.studies.sweep import kernel\n"
             "heavy = {'matplotlib', 'scipy.signal', 'pandas'} & set(sys.modules)\nassert not heavy, sorted(heavy)")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])

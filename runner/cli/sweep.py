@@ -35,7 +35,7 @@ def sweep(
     keep_logs: bool = typer.Option(False, "--keep-logs", help="--engine trial: keep each condition's log in DIR/logs."),
 ) -> None:
     """Run a protocol over many simulated conditions: a grid or a sampled design of its parameters."""
-    from runner.studies.sweep.engine import EngineError
+    from runner.studies.sweep.engine import FAST_HINT, EngineError, kernel_available, kernel_name
     from runner.studies.sweep.executor import ClusterError, require_cluster_extra
     from runner.studies.sweep.results import ResultsError
     from runner.studies.sweep.run import ENGINES, SweepObserver, run_sweep
@@ -63,8 +63,11 @@ def sweep(
 
     def planned(conditions: int, batches: int, todo: int) -> None:
         todo_text = f", {todo} to run" if todo != batches else ""
+        ticks = f", {'compiled' if kernel_name() == 'numba' else 'numpy'} ticks" if engine == "batch" else ""
         console.print(f"{spec.name}: {conditions} conditions in {batches} batches of ≤ {spec.batch_size}{todo_text} "
-                      f"(engine {engine})", highlight=False)  # fmt: skip
+                      f"(engine {engine}{ticks})", highlight=False)  # fmt: skip
+        if engine == "batch" and not scheduler and not kernel_available():
+            console.print(f"[yellow]note:[/] {escape(FAST_HINT)}", highlight=False)
         progress.update(task, total=batches, completed=batches - todo)
 
     def batch_done(batch: int, done: int, total: int) -> None:

@@ -23,6 +23,7 @@ condition's values), so the two engines' reasons read the same.
 from __future__ import annotations
 
 import math
+import os
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -67,6 +68,26 @@ NOISE_CHUNK = 256  # ticks of sensor noise drawn per condition at a time
 # The controller-state fields the batch engine records when asked (the names of the log's /controller/state)
 TRACE_FIELDS = ("t_s", "theta_rad", "n1", "n2", "tau_x_nm", "tau_y_nm", "beta", "V", "V_dot",
                 "tau_radius_filtered_nm", "correction_rate_rad_s")  # fmt: skip
+
+
+FAST_HINT = ("the fast extra is not installed: pip install -e '.[fast]' (numba) runs the batch engine's ticks "
+             "compiled, several times faster")
+KERNEL_ENV = "VALVE_SWEEP_KERNEL"  # "numpy": the numpy ticks even where numba is installed (for comparisons)
+
+
+def kernel_available() -> bool:
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def kernel_name() -> str:
+    """The batch engine's ticks here: "numba" (compiled) or "numpy"."""
+    if os.environ.get(KERNEL_ENV, "").strip().lower() == "numpy":
+        return "numpy"
+    return "numba" if kernel_available() else "numpy"
 
 
 class EngineError(ValueError):
@@ -319,8 +340,25 @@ def _moves(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, q_pre, q_grasp):
     return q_t, q_cmd, qd_cmd, end_tick + 1
 
 
-def run_batch(items: Sequence[tuple[Protocol, Trial]], *, record: bool = False) -> BatchOutput:
-    """Simulate the conditions `items` (protocol, trial) in lockstep; one row each (and traces, if `record`)."""
+class NoiseBlocks:
+    """Every condition's sensor noise for the grasp and correction ticks, drawn NOISE_CHUNK ticks at a time."""
+
+    def __init__(self, noise: SensorNoiseBatch, n: int) -> None:
+        self._noise, self._columns = noise, np.arange(n)
+        self._buf, self._at = np.empty((0, 6, n)), 0
+
+    def at(self, s: int) -> np.ndarray:
+        """Tick s's rows (6, N); s counts up from 0, one tick at a time."""
+        if s - self._at >= self._buf.shape[0]:
+            self._buf, self._at = self._noise.block(NOISE_CHUNK, self._columns), s
+        return self._buf[s - self._at]
+
+
+def run_batch(items: Sequence[tuple[Protocol, Trial]], *, record: bool = False,
+              kernel: str | None = None) -> BatchOutput:  # fmt: skip
+    """Simulate the conditions `items` (protocol, trial) in lockstep; one row each (and traces, if `record`).
+    `kernel`: "numba" (kernel.py, the `fast` extra) or "numpy" for the grasp and correction ticks; default:
+    numba where it is installed (`kernel_name`)."""
     for p, _ in items:
         check_batchable(p)
     prm = _Params(items)
@@ -329,6 +367,10 @@ def run_batch(items: Sequence[tuple[Protocol, Trial]], *, record: bool = False) 
     noise = SensorNoiseBatch(prm.seeds, prm.sigma)
     q_pre, q_grasp = _plan(prm, ends)
     q_t, q_cmd, qd_cmd, first_tick = _moves(prm, ends, noise, q_pre, q_grasp)
+    if (kernel or kernel_name()) == "numba":
+        from .kernel import grasp_and_correct
+
+        return grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
     return _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
 
 
@@ -366,8 +408,7 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
     trace = {f: np.full((steps, n), np.nan) for f in fields}
     peak_tau = np.full(n, -np.inf)
     peak_rate = np.full(n, -np.inf)
-    buf = np.empty((0, 6, n))
-    buf_at = 0
+    blocks = NoiseBlocks(noise, n)
     monitors: dict[int, SafetyMonitor] = {}
     cos_limit = np.cos(np.radians(prm.max_correction_deg))
     zeros = np.zeros(n)
@@ -377,9 +418,6 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
     for s in range(steps):
         if not alive.any():
             break
-        if s - buf_at >= buf.shape[0]:  # the next NOISE_CHUNK rows of every condition's stream
-            buf = noise.block(NOISE_CHUNK, np.arange(n))
-            buf_at = s
         g = first_tick + s
         t_s = (g * prm.period_ns) * 1e-9
         act = alive
@@ -393,7 +431,7 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
         if s == 0:  # the fingers close on the first grasp tick: they centre the valve where the tool is
             grasp_point = tool_in_valve_batch(cols, p, rows_v)[2]
         force, tau, m_new, _, _ = contact_batch(cols, p, rows_v, grasp_point, prm.contact)
-        v, sat = sensor_sample_batch(np.concatenate([force, tau]), prm.bias, buf[s - buf_at], prm.limit)
+        v, sat = sensor_sample_batch(np.concatenate([force, tau]), prm.bias, blocks.at(s), prm.limit)
         torque = v[3:]
         q_bad = ~np.isfinite(q_meas).all(axis=0)
         tripped = act & (q_bad | _sensor_trips(v, sat, prm))
@@ -494,8 +532,13 @@ def _grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)
             in_grasp &= ~settled
             in_correct |= settled
         alive = ~ends.done
+    return _rows(prm, ends, trace, fields, first_logged, last_logged, first_tick, peak_tau, peak_rate, record)
+
+
+def _rows(prm, ends, trace, fields, first_logged, last_logged, first_tick, peak_tau, peak_rate, record):
+    """Each condition's row (and its trace, if `record`) from the loop's per-tick trace (steps, N) per field."""
     rows, traces = [], []
-    for i in range(n):
+    for i in range(prm.n):
         a, b = first_logged[i], last_logged[i]
         sel = slice(a, b + 1) if a >= 0 else slice(0, 0)
         tr = {f: trace[f][sel, i] for f in fields}

@@ -109,6 +109,7 @@ def run_sweep(
     meta: dict[str, Any] = {
         "format": results.SWEEP_FORMAT, "name": spec.name, "spec": spec.to_json(), "spec_sha256": spec.sha256(),
         "protocol_sha256": spec.base_protocol().sha256(), "software_version": __version__, "engine": engine_name,
+        "kernel": engine.kernel_name() if engine_name == "batch" else "",
         "scheduler": scheduler or "", "executor": executor.description, "workers": executor.workers,
         "hostname": socket.gethostname(), "conditions": n, "batches": len(plan), "batch_size": spec.batch_size,
         "status": "running", "started_unix": time.time(), "runs": [*earlier.get("runs", []), {
