@@ -39,8 +39,8 @@ TRACE_ORDER = ("t_s", "theta_rad", "n1", "n2", "tau_x_nm", "tau_y_nm", "beta", "
                "tau_radius_filtered_nm", "correction_rate_rad_s", "n_norm")  # fmt: skip
 
 _jit = njit(cache=True, error_model="numpy")  # numpy's float semantics: x/0 is ±inf or NaN, not an exception
-# The helpers are inlined into `_tick`: a call that passes arrays costs their reference counts (atomic), which
-# summed to more than the arithmetic
+# The helpers are inlined into `_tick`: up to ~10 % faster ticks (the best of four alternated runs; the medians
+# were equal), for 29 s of first compile instead of 20
 _inline = njit(cache=True, error_model="numpy", inline="always")
 
 
