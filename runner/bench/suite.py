@@ -359,7 +359,7 @@ def bench_sweep(reps: int, work: Path, dryrun_factor: float, progress: Progress 
     spec.write_text(f'name = "bench"\nprotocol = "{PROTOCOL}"\n[axes]\n'
                     f"tilt_x0_deg = {{ start = -15.0, stop = 15.0, num = {nx} }}\n"
                     f"tilt_y0_deg = {{ start = -15.0, stop = 15.0, num = {ny} }}\n", encoding="utf-8")  # fmt: skip
-    factors, walls, cpus, sim_s = [], [], [], 0.0
+    factors, walls, cpus, sim_s, kernel = [], [], [], 0.0, ""
     for rep in range(reps):
         out = work / f"sweep-{rep}"
         usage0 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -374,7 +374,8 @@ def bench_sweep(reps: int, work: Path, dryrun_factor: float, progress: Progress 
         if proc.returncode != 0:
             tail = proc.stdout[-2000:] + proc.stderr[-2000:]
             raise RuntimeError(f"the sweep failed (exit {proc.returncode}): {tail}")
-        sim_s = float(json.loads((out / "sweep.json").read_text(encoding="utf-8"))["simulated_correction_s"])
+        meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+        sim_s, kernel = float(meta["simulated_correction_s"]), str(meta.get("kernel", ""))
         factors.append(sim_s / wall)
         walls.append(wall)
         if progress is not None:
@@ -382,6 +383,7 @@ def bench_sweep(reps: int, work: Path, dryrun_factor: float, progress: Progress 
     factor = percentile(factors, 50.0)
     return {"sweep_speed_factor": factor, "sweep_speed_factor_p99": percentile(factors, 1.0),
             "sweep_wall_s": percentile(walls, 50.0), "sweep_sim_s": sim_s, "sweep_conditions": nx * ny,
+            "sweep_kernel": kernel,  # the batch engine's ticks: numba (the fast extra) or numpy
             "sweep_vs_dryrun_ratio": factor / dryrun_factor if dryrun_factor > 0 else math.nan,
             # what two fully busy cores would give for the CPU it took (as dryrun_cpu_bound_speed_factor): on a
             # shared machine, the ratio of the two says more than the wall-clock one

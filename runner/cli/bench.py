@@ -75,6 +75,8 @@ def render(result: dict[str, Any]) -> None:
         mark = "[green]met[/]" if t["met"] else ("[red]missed[/]" if t["met"] is False else "[yellow]n/a[/]")
         targets.add_row(key, _fmt(t["value"], ".4g"), t["target"], mark)
     console.print(targets)
+    if result.get("sweep_kernel"):  # the sweep's figures depend on it: numba (the fast extra) or numpy
+        console.print(f"sweep ticks: {result['sweep_kernel']}", highlight=False)
     ratios = [(k, v) for k, v in result.items() if k.endswith("_ratio") or k.endswith("_speedup_vs_library")]
     for key, value in ratios:
         console.print(f"{key}: {_fmt(value, '.2f')}", highlight=False)
