@@ -171,6 +171,19 @@ def test_workers_die_with_a_sigkilled_parent_and_resume_is_not_blocked(tmp_path:
     assert finished_logs(out) == dict.fromkeys(trials, 1)
 
 
+
+@pytest.mark.skipif(not LINUX_PROC, reason="finds the workers through /proc")
+def test_a_sigkilled_sweep_s_workers_die_with_it(tmp_path: Path) -> None:
+    spec = tmp_path / "slow.toml"  # a batch of one full-length condition each: the pool is busy when killed
+    spec.write_text('name = "slow"\nprotocol = "paper-hardware"\nbatch_size = 1\n[axes]\n'
+                    'tilt_x0_deg = [-8.0, -4.0, 4.0, 8.0]\n', encoding="utf-8")  # fmt: skip
+    proc = popen([VALVE, "sweep", spec, "--out", tmp_path / "out", "--workers", "2"], start_new_session=True)
+    workers = wait_for(lambda: children(proc.pid) if len(children(proc.pid)) == 2 else [], "two workers", proc)
+    _PIDS.extend(workers)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(WAIT_S)
+    wait_for(lambda: not any(alive(w) for w in workers), "the workers to die with their parent")
+
 PARENT_WATCH = textwrap.dedent(
     """
     import multiprocessing as mp, os, sys, time

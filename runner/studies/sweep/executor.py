@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -52,10 +53,19 @@ def run_task(task: BatchTask) -> list[dict[str, Any]]:
                                                                                               strict=True)]  # fmt: skip
 
 
-def _worker_init() -> None:
-    from runner.lab.interrupt import ignore_in_worker
+def _worker_init(parent_pid: int) -> None:
+    from runner.lab.interrupt import die_with_parent, ignore_in_worker
 
+    die_with_parent(parent_pid)  # it ignores SIGTERM: without this a SIGKILLed sweep's workers would linger
     ignore_in_worker()  # the parent decides what Ctrl-C means; a worker must not die half way through a batch
+
+
+def local_pool(workers: int) -> ProcessPoolExecutor:
+    """`workers` processes of this machine that ignore SIGINT/SIGTERM and die with this one. Forked on Linux:
+    a worker starts with the parent's imports (the engine's), where forkserver (Python 3.14's default) or
+    spawn import them again in each worker (3 to 4 s more for a sweep on 2 cores)."""
+    ctx = mp.get_context("fork" if sys.platform.startswith("linux") else None)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),))
 
 
 class InlineExecutor:
@@ -76,13 +86,13 @@ class InlineExecutor:
 
 
 class LocalExecutor:
-    """A pool of `workers` processes on this machine; they ignore SIGINT/SIGTERM (the client stops them)."""
+    """A pool of `workers` processes on this machine (`local_pool`; the client stops them)."""
 
     def __init__(self, workers: int, fn: Callable[[BatchTask], Any] = run_task) -> None:
         self.workers = workers
         self.description = f"local pool of {workers} processes"
         self.fn = fn
-        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(), initializer=_worker_init)
+        self.pool = local_pool(workers)
 
     def run(self, tasks: Sequence[BatchTask]) -> Iterator[tuple[BatchTask, Any]]:
         pending: dict[Future, BatchTask] = {}
