@@ -8,6 +8,8 @@ the order here is the order of `valve --help`.
 
 from __future__ import annotations
 
+import gc
+
 import typer
 
 app = typer.Typer(
@@ -62,4 +64,9 @@ admittance.register(app)
 
 
 def main() -> None:
-    app()
+    try:
+        app()
+    finally:
+        # The process ends here: its last collections need not walk every object of numpy, pandas,
+        # matplotlib... (0.3 s of a sweep's exit). What must run at exit is atexit's, which still runs.
+        gc.freeze()
