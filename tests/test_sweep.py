@@ -261,6 +261,16 @@ def test_a_sweep_writes_its_results_parts_summary_and_figures(small) -> None:
     assert "## Figures" in (out / "summary.md").read_text(encoding="utf-8")
 
 
+def test_figures_drawn_side_by_side_are_the_ones_drawn_one_after_the_other(small, tmp_path) -> None:
+    from matplotlib.image import imread
+
+    spec_path, out, outcome = small  # its figures were drawn in this process (workers=1)
+    made = figures.figures(_table(out), load_spec(spec_path), tmp_path / "figures", jobs=2)
+    assert [p.name for p in made] == [p.name for p in outcome.figures]
+    for here, there in zip(outcome.figures, made, strict=True):
+        assert np.array_equal(imread(here), imread(there)), here.name  # pixel for pixel
+
+
 def test_a_killed_sweep_resumes_to_the_uninterrupted_table(small, tmp_path) -> None:
     spec_path, whole, _ = small
     out = tmp_path / "killed"

@@ -73,6 +73,7 @@ class InlineExecutor:
 
     description = "inline"
     workers = 1
+    local_jobs = 1  # the processes of this machine the report may draw in
 
     def __init__(self, fn: Callable[[BatchTask], Any] = run_task) -> None:
         self.fn = fn
@@ -89,7 +90,7 @@ class LocalExecutor:
     """A pool of `workers` processes on this machine (`local_pool`; the client stops them)."""
 
     def __init__(self, workers: int, fn: Callable[[BatchTask], Any] = run_task) -> None:
-        self.workers = workers
+        self.workers = self.local_jobs = workers
         self.description = f"local pool of {workers} processes"
         self.fn = fn
         self.pool = local_pool(workers)
@@ -145,6 +146,7 @@ class DaskExecutor:
         info = self.client.scheduler_info()
         self.workers = sum(w.get("nthreads", 1) for w in info.get("workers", {}).values())
         self.description = f"Dask scheduler {address} ({len(info.get('workers', {}))} workers, {self.workers} threads)"
+        self.local_jobs = default_workers()  # the cluster runs the batches; this machine's cores draw the report
         self._futures: list[Any] = []
 
     def run(self, tasks: Sequence[BatchTask]) -> Iterator[tuple[BatchTask, Any]]:

@@ -10,6 +10,7 @@ Cells and values pool the conditions of the other axes. Sampled designs (scatter
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,19 +47,34 @@ def _is_numeric(s: pd.Series) -> bool:
     return pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s)
 
 
-def tilt_maps(df: pd.DataFrame, out: Path) -> list[Path]:
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    fig.set_layout_engine(None)  # tight_layout's placeholder engine makes savefig lay the figure out again
+    fig.savefig(path)
+    _pyplot().close(fig)
+    return path
+
+
+def _tilt_cells(df: pd.DataFrame) -> tuple[list[np.ndarray], list[Any], list[Any]]:
+    """The (θy0, θx0) cell of each condition, and the cells' θx0 and θy0 levels."""
     x, xs = _levels(df["tilt_x0_deg"])
     y, ys = _levels(df["tilt_y0_deg"])
-    keys = [y.to_numpy(), x.to_numpy()]
-    shares = _outcome_shares(df, keys)  # each cell's share of each outcome (one groupby, not one per outcome)
-    conv = shares["converged"].unstack().reindex(index=ys, columns=xs)
+    return [y.to_numpy(), x.to_numpy()], xs, ys
+
+
+def convergence_time_map(df: pd.DataFrame, path: Path) -> Path:
+    plt = _pyplot()
+    keys, xs, ys = _tilt_cells(df)
+    conv = _outcome_shares(df, keys)["converged"].unstack().reindex(index=ys, columns=xs)
     time_med = df["convergence_time_s"].groupby(keys).median().unstack().reindex(index=ys, columns=xs)
-    made = []
     fig, ax = plt.subplots(figsize=(6.4, 5.2), dpi=120)
     mesh = ax.pcolormesh(xs, ys, np.ma.masked_invalid(time_med.to_numpy()), shading="nearest", cmap="viridis")
     ax.set_facecolor("#d9d9d9")  # cells where nothing converged
@@ -69,10 +85,13 @@ def tilt_maps(df: pd.DataFrame, out: Path) -> list[Path]:
     ax.set_ylabel("θy0 (°)")
     ax.set_title("Convergence time; red: the basin's edge (half converge), grey: none converged", fontsize=9)
     fig.tight_layout()
-    path = out / "convergence-time-map.png"
-    fig.savefig(path)
-    plt.close(fig)
-    made.append(path)
+    return _save(fig, path)
+
+
+def outcome_map(df: pd.DataFrame, path: Path) -> Path:
+    plt = _pyplot()
+    keys, xs, ys = _tilt_cells(df)
+    shares = _outcome_shares(df, keys)  # each cell's share of each outcome (one groupby, not one per outcome)
     fig, axes = plt.subplots(1, len(OUTCOMES), figsize=(12, 3.4), dpi=110, sharey=True)
     for ax, outcome in zip(axes, OUTCOMES, strict=True):
         share = shares[outcome].unstack().reindex(index=ys, columns=xs)
@@ -81,19 +100,11 @@ def tilt_maps(df: pd.DataFrame, out: Path) -> list[Path]:
         ax.set_xlabel("θx0 (°)")
     axes[0].set_ylabel("θy0 (°)")
     fig.colorbar(mesh, ax=axes, label="share of the cell's conditions")
-    path = out / "outcome-map.png"
-    fig.savefig(path)
-    plt.close(fig)
-    made.append(path)
-    return made
+    return _save(fig, path)
 
 
-def axis_curve(df: pd.DataFrame, key: str, out: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def axis_curve(df: pd.DataFrame, key: str, path: Path) -> Path:
+    plt = _pyplot()
     col = df[key]
     numeric = _is_numeric(col)
     level, order = _levels(col) if numeric else (col.astype(str), sorted(col.astype(str).unique()))
@@ -112,26 +123,37 @@ def axis_curve(df: pd.DataFrame, key: str, out: Path) -> Path:
     ax.set_xlabel(key)
     ax.set_title(f"{key}: other axes pooled", fontsize=9)
     fig.tight_layout()
-    path = out / f"axis-{key.replace('.', '-')}.png"
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
-def figures(df: pd.DataFrame, spec: SweepSpec, out: Path) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
+def _drawings(df: pd.DataFrame, spec: SweepSpec, out: Path) -> list[tuple[Callable[..., Path], tuple[Any, ...]]]:
+    """The figures the axes call for, each as (function, its arguments); the function returns its path."""
     keys = [a.key for a in spec.axes]
-    made: list[Path] = []
+    made: list[tuple[Callable[..., Path], tuple[Any, ...]]] = []
     both = all(k in keys for k in CASE_AXES)
     if both:
-        made += tilt_maps(df, out)
+        made += [(convergence_time_map, (df, out / "convergence-time-map.png")),
+                 (outcome_map, (df, out / "outcome-map.png"))]  # fmt: skip
     for key in keys:
         if both and key in CASE_AXES:
             continue
         if df[key].map(lambda v: isinstance(v, list | tuple | np.ndarray)).any():
             continue  # a vector axis (e.g. calibration offsets): the table has it, no curve
-        made.append(axis_curve(df, key, out))
+        made.append((axis_curve, (df, key, out / f"axis-{key.replace('.', '-')}.png")))
     return made
+
+
+def figures(df: pd.DataFrame, spec: SweepSpec, out: Path, *, jobs: int = 1) -> list[Path]:
+    """The figures in `out`; with jobs > 1, drawn side by side in that many processes forked from this one
+    (so they start with matplotlib imported), the same files as drawn here one after the other."""
+    out.mkdir(parents=True, exist_ok=True)
+    drawings = _drawings(df, spec, out)
+    if jobs <= 1 or len(drawings) <= 1:
+        return [draw(*args) for draw, args in drawings]
+    from .executor import local_pool
+
+    with local_pool(min(jobs, len(drawings))) as pool:
+        return [f.result() for f in [pool.submit(draw, *args) for draw, args in drawings]]
 
 
 def _fmt(v: float, spec: str = ".3g") -> str:
@@ -194,9 +216,10 @@ def summary_markdown(df: pd.DataFrame, spec: SweepSpec, meta: dict[str, Any], ma
     return "\n".join(lines)
 
 
-def write_report(directory: Path, spec: SweepSpec, table: pa.Table, meta: dict[str, Any]) -> list[Path]:
+def write_report(directory: Path, spec: SweepSpec, table: pa.Table, meta: dict[str, Any], *,
+                 jobs: int = 1) -> list[Path]:  # fmt: skip
     df = table.to_pandas()
-    made = figures(df, spec, Path(directory) / FIGURES_DIR)
+    made = figures(df, spec, Path(directory) / FIGURES_DIR, jobs=jobs)
     (Path(directory) / SUMMARY_FILE).write_text(summary_markdown(df, spec, meta, made, Path(directory)),
                                                 encoding="utf-8")  # fmt: skip
     return made

@@ -143,5 +143,5 @@ def run_sweep(
     results.write_sweep_json(directory, meta)
     from .figures import write_report
 
-    figures = write_report(directory, spec, table, meta)
+    figures = write_report(directory, spec, table, meta, jobs=executor.local_jobs)
     return SweepOutcome(directory, counts, n, len(plan), len(todo), total_wall, sim_s, figures, meta)
