@@ -3,14 +3,59 @@
 One module per command group: run (run, plan, protocols), session (resume, status, recover), analysis (analyze,
 inspect), replay, live (replay-live, and run's --live options with panel.py), sweep, bench; then the groups: robot
 (the Gen3), netft (the sensor), sim (simulation tools), admittance. Each adds its commands with `register(app)`;
-the order here is the order of `valve --help`.
+`COMMANDS` names each command's module, in the order of `valve --help`. A module is imported when one of its
+commands is looked up, so that a command does not import the libraries of all the others (half a second of
+`valve sweep`'s start).
 """
 
 from __future__ import annotations
 
+import functools
 import gc
+import importlib
+from collections.abc import Iterator, Mapping
 
 import typer
+from typer.core import TyperGroup
+
+# Each command's module in runner.cli ("" for the commands of this one), in the order of `valve --help`.
+COMMANDS = {
+    "run": "run", "plan": "run", "protocols": "run", "resume": "session", "status": "session", "recover": "session",
+    "analyze": "analysis", "inspect": "analysis", "replay": "replay", "replay-live": "live", "sweep": "sweep",
+    "bench": "bench", "version": "", "sim-netft": "netft", "netft-read": "netft", "robot": "robot", "arm": "robot",
+    "netft": "netft", "sim": "sim", "admittance": "admittance",
+}  # fmt: skip
+
+
+@functools.cache
+def registered(module: str) -> typer.Typer:
+    """The commands of runner.cli.`module`, as its `register` adds them (imported on the first call)."""
+    commands = typer.Typer()
+    importlib.import_module(f"runner.cli.{module}").register(commands)
+    return commands
+
+
+class _Commands(Mapping):
+    """`valve`'s commands by name, in the order of COMMANDS; one of another module is built when looked up."""
+
+    def __init__(self, here: Mapping) -> None:
+        self.here = here
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(COMMANDS)
+
+    def __len__(self) -> int:
+        return len(COMMANDS)
+
+    def __getitem__(self, name: str):
+        module = COMMANDS[name]
+        return typer.main.get_group(registered(module)).commands[name] if module else self.here[name]
+
+
+class _Group(TyperGroup):
+    def __init__(self, *, commands: Mapping | None = None, **kwargs) -> None:
+        super().__init__(commands=_Commands(commands or {}), **kwargs)
+
 
 app = typer.Typer(
     name="valve",
@@ -18,6 +63,7 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    cls=_Group,
 )
 
 
@@ -26,41 +72,12 @@ def _root() -> None:
     """Robotic valve turning with reaction-torque feedback."""
 
 
-from runner.cli import (  # noqa: E402
-    admittance,
-    analysis,
-    bench,
-    live,
-    netft,
-    replay,
-    robot,
-    run,
-    session,
-    sim,
-    sweep,
-)
-
-run.register(app)  # run, plan, protocols
-session.register(app)  # resume, status, recover
-analysis.register(app)  # analyze, inspect
-replay.register(app)  # replay
-live.register(app)  # replay-live
-sweep.register(app)  # sweep
-bench.register(app)  # bench
-
-
 @app.command()
 def version() -> None:
     """Print the software version."""
     from runner import __version__
 
     typer.echo(__version__)
-
-
-robot.register(app)  # the groups, one per device and per job
-netft.register(app)
-sim.register(app)
-admittance.register(app)
 
 
 def main() -> None:
