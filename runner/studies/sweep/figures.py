@@ -9,6 +9,7 @@ Cells and values pool the conditions of the other axes. Sampled designs (scatter
 
 from __future__ import annotations
 
+import gc
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -153,7 +154,12 @@ def figures(df: pd.DataFrame, spec: SweepSpec, out: Path, *, jobs: int = 1) -> l
     from .executor import local_pool
 
     with local_pool(min(jobs, len(drawings))) as pool:
-        return [f.result() for f in [pool.submit(draw, *args) for draw, args in drawings]]
+        gc.freeze()  # the children (forked at the first submit) then collect without walking, so copying, this heap
+        try:
+            futures = [pool.submit(draw, *args) for draw, args in drawings]
+        finally:
+            gc.unfreeze()
+        return [f.result() for f in futures]
 
 
 def _fmt(v: float, spec: str = ".3g") -> str:
