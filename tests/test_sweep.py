@@ -216,6 +216,26 @@ def test_the_compiled_ticks_agree_with_the_numpy_ticks(agreement) -> None:
     assert worst <= 1e-9
 
 
+@pytest.mark.parametrize("sigma_min", [0.005, 0.039, 0.04, 0.0401, 0.2])
+def test_the_compiled_solve_is_dls_solve_near_and_far_from_a_singularity(sigma_min) -> None:
+    """eq. 20's guarded solve in the kernel against `kin.dls_solve`, on matrices whose smallest singular value
+    is below, at and above σ₀ = 0.04 (the damped SVD route, the boundary, the plain solve)."""
+    pytest.importorskip("numba", reason="the fast extra (numba) is not installed")
+    from drivers import kinematics as kin
+    from runner.studies.sweep.kernel import _dls_solve
+
+    rng = np.random.default_rng(int(sigma_min * 1e4))
+    for _ in range(20):
+        u, _r = np.linalg.qr(rng.normal(size=(6, 6)))
+        v, _r = np.linalg.qr(rng.normal(size=(6, 6)))
+        a = np.ascontiguousarray(u @ np.diag([1.5, 1.0, 0.7, 0.4, 0.2, sigma_min]) @ v.T)
+        b = rng.normal(size=6)
+        x = np.empty(6)
+        _dls_solve(a, b, x, np.empty((6, 6)), np.empty((6, 7)))
+        expected = kin.dls_solve(np.asfortranarray(a), b.copy())
+        assert np.allclose(x, expected, rtol=1e-9, atol=1e-12), (sigma_min, x, expected)
+
+
 def test_a_command_the_scalar_checks_let_through_finishes_its_tick_as_in_the_kernel(tmp_path, monkeypatch) -> None:
     """The compiled tick sends a command its cheap tests flag to the scalar checks; when those let it through,
     the tick finishes from Python. Flag every command (a 0.001° correction limit) and let all through: the
