@@ -4,14 +4,18 @@
 operations in the same order, but each tick is one call of `_tick`, which walks the conditions one at a time in
 scalars instead of one numpy operation at a time on (…, N) arrays. Why: the numpy tick costs 12–16 µs of CPU
 per condition-tick on this machine, bound by numpy's per-call and per-element cost (~500 calls a tick); the
-same arithmetic in scalars costs about 1 µs.
+compiled one 2.5–3.8 µs (docs/performance.md).
 
 What needs words stays in Python, as in the numpy loop: a tick's trips are flagged by the kernel and worded
 by engine._sensor_reason and the scalar SafetyMonitor; a command the cheap tests flag goes to
-engine._command_checks, and when that lets it through `_commit` finishes its tick.
+engine._command_checks, and when that lets it through a second `_tick` call (`commit_only`) finishes its tick.
 
-Agreement: tests/test_sweep_kernel.py holds this loop to the numpy one (to rounding: eq. 20's solve eliminates
-in another order than the numpy twin's, and np.linalg's SVD route near σ₀ is LAPACK's, as `kin.dls_solve`).
+Agreement: tests/test_sweep.py holds this loop to the numpy one and to the per-trial dry run (to rounding:
+eq. 20's solve eliminates in another order than LAPACK's gesv), and its solve to `kin.dls_solve`.
+
+Why the scalar functions that are plain float arithmetic (control._omega_in_valve, _n_dot, _rate_per_beta,
+valve._frame_scalars, …) are written out here rather than compiled where they are: numba's cache is keyed on
+this file alone, so a change to one of them elsewhere would leave a stale compiled tick in the cache.
 """
 
 from __future__ import annotations
