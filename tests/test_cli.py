@@ -6,8 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import typer
-
 from runner.cli import COMMANDS, registered
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -15,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_every_command_is_listed_under_the_module_that_registers_it() -> None:
     for module in set(COMMANDS.values()) - {""}:
-        names = set(typer.main.get_group(registered(module)).commands)
+        names = set(registered(module).commands)
         assert names == {name for name, m in COMMANDS.items() if m == module}, module
 
 

@@ -28,11 +28,12 @@ COMMANDS = {
 
 
 @functools.cache
-def registered(module: str) -> typer.Typer:
-    """The commands of runner.cli.`module`, as its `register` adds them (imported on the first call)."""
+def registered(module: str) -> TyperGroup:
+    """The commands of runner.cli.`module` as a click group, as its `register` adds them (imported and built on
+    the first call, once however many of its commands are looked up)."""
     commands = typer.Typer()
     importlib.import_module(f"runner.cli.{module}").register(commands)
-    return commands
+    return typer.main.get_group(commands)
 
 
 class _Commands(Mapping):
@@ -49,7 +50,7 @@ class _Commands(Mapping):
 
     def __getitem__(self, name: str):
         module = COMMANDS[name]
-        return typer.main.get_group(registered(module)).commands[name] if module else self.here[name]
+        return registered(module).commands[name] if module else self.here[name]
 
 
 class _Group(TyperGroup):
