@@ -236,6 +236,92 @@ def test_the_compiled_solve_is_dls_solve_near_and_far_from_a_singularity(sigma_m
         assert np.allclose(x, expected, rtol=1e-9, atol=1e-12), (sigma_min, x, expected)
 
 
+def test_a_condition_s_numbers_do_not_depend_on_its_lanes(agreement) -> None:
+    """The compiled tick walks the conditions in blocks of 8 lanes (padded to whole blocks): the same 24
+    conditions run as 13 and 11 (other blocks, other neighbours, pads) give the same rows and traces, bit for bit."""
+    pytest.importorskip("numba", reason="the fast extra (numba) is not installed")
+    conds, whole, _ = agreement
+    items = [(c.protocol, c.trial) for c in conds]
+    parts = [engine.run_batch(items[:13], record=True, kernel="numba"),
+             engine.run_batch(items[13:], record=True, kernel="numba")]  # fmt: skip
+    rows = [r for p in parts for r in p.rows]
+    traces = [t for p in parts for t in p.traces]
+    for c, ra, rb, ta, tb in zip(conds, whole.rows, rows, whole.traces, traces, strict=True):
+        assert ra == pytest.approx(rb, nan_ok=True), c.values
+        for f in engine.TRACE_FIELDS:
+            assert np.array_equal(ta[f], tb[f], equal_nan=True), (f, c.values)
+
+
+def test_the_lanes_sin_and_cos_are_libm_s_to_an_ulp() -> None:
+    """The lanes' sin and cos (fdlibm's kernels after a Cody–Waite reduction by π/2) against numpy's, over the
+    angles a joint reaches in a sweep and far beyond (|x| ≤ 1000 rad, 160 turns): within 1 ulp of the larger
+    result, or within 1e-26 where the result is a zero's rounding (near kπ/2: the reduction keeps π/2 to 99 bits,
+    without fdlibm's last tail); NaN for NaN and ±inf."""
+    pytest.importorskip("numba", reason="the fast extra (numba) is not installed")
+    from numba import njit
+
+    from runner.studies.sweep import kernel
+
+    @njit(error_model="numpy")
+    def sincos(x, s, c):
+        for i in range(x.shape[0]):
+            s[i], c[i] = kernel._sincos(x[i])
+
+    rng = np.random.default_rng(7)
+    edges = [0.0, -0.0, 1e-300, np.nextafter(np.pi / 4, 0.0)]
+    x = np.concatenate([rng.uniform(-8.0, 8.0, 100_000), rng.uniform(-1e3, 1e3, 50_000),
+                        np.arange(-64, 65) * (np.pi / 4), edges])  # fmt: skip
+    s, c = np.empty_like(x), np.empty_like(x)
+    sincos(x, s, c)
+    for got, want in ((s, np.sin(x)), (c, np.cos(x))):
+        ulp = np.spacing(np.maximum(np.abs(got), np.abs(want)))
+        assert np.all(np.abs(got - want) <= np.maximum(ulp, 1e-26)), float(np.max(np.abs(got - want) / ulp))
+    bad = np.array([np.nan, np.inf, -np.inf])
+    s, c = np.empty(3), np.empty(3)
+    sincos(bad, s, c)
+    assert np.isnan(s).all() and np.isnan(c).all()
+
+
+def test_the_lanes_solve_is_dls_solve_where_it_takes_the_plain_route() -> None:
+    """eq. 20's solve for 8 lanes at once (aᵀa by Cholesky) against `kin.dls_solve`: its test of σ_min(a) > σ₀
+    as `kin._well_conditioned_batch` decides it, and the same x where it holds, on matrices with σ_min from
+    0.005 to 0.5 (the lanes that fail go to `_dls_solve`, tested above)."""
+    pytest.importorskip("numba", reason="the fast extra (numba) is not installed")
+    from numba import njit
+
+    from drivers import kinematics as kin
+    from runner.studies.sweep import kernel
+
+    @njit(error_model="numpy")
+    def solve(buf):
+        kernel._solve_lanes(buf)
+
+    rng = np.random.default_rng(11)
+    w = kernel.W
+    lanes = ([0.005, 0.02, 0.039, 0.0399, 0.0401, 0.041, 0.2, 0.5], [0.3, 0.045, 0.03, 0.1, 0.04, 0.06, 0.01, 1.0])
+    for sigmas in lanes:
+        buf = np.full(kernel.ROWS * w, np.nan)
+        mats, rhs = [], []
+        for lane, sigma_min in enumerate(sigmas):
+            u, _r = np.linalg.qr(rng.normal(size=(6, 6)))
+            v, _r = np.linalg.qr(rng.normal(size=(6, 6)))
+            a = u @ np.diag([1.5, 1.0, 0.7, 0.4, 0.2, sigma_min]) @ v.T
+            b = rng.normal(size=6)
+            buf[(kernel.A + np.arange(36)) * w + lane] = a.ravel()
+            buf[(kernel.B + np.arange(6)) * w + lane] = b
+            mats.append(a)
+            rhs.append(b)
+        solve(buf)
+        for lane, (a, b, sigma_min) in enumerate(zip(mats, rhs, sigmas, strict=True)):
+            ok = buf[kernel.OK * w + lane] == 1.0
+            expected_ok = bool(kin._well_conditioned_batch(a[:, :, None].copy())[0])
+            assert ok == expected_ok == (sigma_min > kin._DLS_SIGMA_MIN), (sigma_min, ok, expected_ok)
+            if ok:
+                x = buf[(kernel.X + np.arange(6)) * w + lane]
+                expected = kin.dls_solve(np.asfortranarray(a), b.copy())
+                assert np.allclose(x, expected, rtol=1e-9, atol=1e-12), (sigma_min, x, expected)
+
+
 def test_a_command_the_scalar_checks_let_through_finishes_its_tick_as_in_the_kernel(tmp_path, monkeypatch) -> None:
     """The compiled tick sends a command its cheap tests flag to the scalar checks; when those let it through,
     the tick finishes from Python. Flag every command (a 0.001° correction limit) and let all through: the

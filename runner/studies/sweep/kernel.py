@@ -1,17 +1,22 @@
 """The batch engine's grasp and correction ticks, compiled (numba; the `fast` extra).
 
-`grasp_and_correct` is the twin of engine._grasp_and_correct: the same lockstep loop over ticks, the same
-operations in the same order, but each tick is one call of `_tick`, which walks the conditions one at a time in
-scalars instead of one numpy operation at a time on (…, N) arrays. Why: the numpy tick costs 12–16 µs of CPU
-per condition-tick on this machine, bound by numpy's per-call and per-element cost (~500 calls a tick); the
-compiled one 2.5–3.8 µs (docs/performance.md).
+`grasp_and_correct` is the twin of engine._grasp_and_correct: the same lockstep loop over ticks and the same
+arithmetic, but each tick is one call of `_tick`. It walks the conditions in blocks of W lanes: the heavy math
+of a tick (both 7-joint chains, the contact of eqs. 4–13, the law of eqs. 14–18 and eq. 20's matrices and
+solve) runs over the W lanes at once as SIMD instructions, and what branches per condition (trips, filters,
+β, the checks, the commit) in scalar loops over the lanes. Why: the numpy tick costs 12–16 µs of CPU per
+condition-tick on this machine, bound by numpy's per-call cost; a scalar compiled tick, one condition at a
+time, 3.7–4.4 µs, bound by the latency of its long chains and of 35 libm calls; the lanes 1.6 µs
+(docs/performance.md).
 
 What needs words stays in Python, as in the numpy loop: a tick's trips are flagged by the kernel and worded
 by engine._sensor_reason and the scalar SafetyMonitor; a command the cheap tests flag goes to
 engine._command_checks, and when that lets it through a second `_tick` call (`commit_only`) finishes its tick.
 
 Agreement: tests/test_sweep.py holds this loop to the numpy one and to the per-trial dry run (to rounding:
-eq. 20's solve eliminates in another order than LAPACK's gesv), and its solve to `kin.dls_solve`.
+the lanes' sin and cos are fdlibm's polynomials, not libm's calls; eq. 20 solves through aᵀa by Cholesky, not
+LAPACK's gesv), its lanes to each other (a condition's numbers do not depend on its block), and its solves and
+sin and cos to `kin.dls_solve` and libm.
 
 Why the scalar functions that are plain float arithmetic (control._omega_in_valve, _n_dot, _rate_per_beta,
 valve._frame_scalars, …) are written out here rather than compiled where they are: numba's cache is keyed on
@@ -61,42 +66,6 @@ def _nmin(a, b):
     if a != a or b != b:
         return math.nan
     return a if a <= b else b
-
-
-@_inline
-def _chain(q, tool, axes, origins, cols, p):
-    """`kin.chain_batch` for one configuration q (7,), into axes (7, 3), origins (7, 3), cols (3, 3), p (3,)."""
-    x0, x1, x2, y0, y1, y2, z0, z1, z2 = 1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0  # base → 0: Rx(π)
-    p0 = p1 = p2 = 0.0
-    for i in range(6):  # α = π/2
-        axes[i, 0], axes[i, 1], axes[i, 2] = z0, z1, z2
-        origins[i, 0], origins[i, 1], origins[i, 2] = p0, p1, p2
-        th = q[i] + _TH0[i]
-        c, s = math.cos(th), math.sin(th)
-        d = _D[i]
-        p0, p1, p2 = p0 + d * z0, p1 + d * z1, p2 + d * z2
-        x0, x1, x2, y0, y1, y2, z0, z1, z2 = (c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2, z0, z1, z2,
-                                              s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2)  # fmt: skip
-    axes[6, 0], axes[6, 1], axes[6, 2] = z0, z1, z2
-    origins[6, 0], origins[6, 1], origins[6, 2] = p0, p1, p2
-    th = q[6] + _TH0[6]
-    c, s = math.cos(th), math.sin(th)
-    d = _D[6]
-    p0, p1, p2 = p0 + d * z0, p1 + d * z1, p2 + d * z2
-    x0, x1, x2, y0, y1, y2, z0, z1, z2 = (c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2,
-                                          s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2, -z0, -z1, -z2)  # fmt: skip
-    cols[0, 0], cols[0, 1], cols[0, 2] = x0, x1, x2
-    cols[1, 0], cols[1, 1], cols[1, 2] = y0, y1, y2
-    cols[2, 0], cols[2, 1], cols[2, 2] = z0, z1, z2
-    p[0], p[1], p[2] = p0 + tool * z0, p1 + tool * z1, p2 + tool * z2
-
-
-@_inline
-def _in_valve(r, i, v0, v1, v2):
-    """R_Vᵀ v for the valve rows r (3, 4, N) of condition i: Σ_k r[k, c] v_k, summed over k in order."""
-    return (r[0, 0, i] * v0 + r[1, 0, i] * v1 + r[2, 0, i] * v2,
-            r[0, 1, i] * v0 + r[1, 1, i] * v1 + r[2, 1, i] * v2,
-            r[0, 2, i] * v0 + r[1, 2, i] * v1 + r[2, 2, i] * v2)  # fmt: skip
 
 
 @_inline
@@ -188,68 +157,377 @@ def _dls_solve(a, b, x, ata, aug):
 
 
 @_inline
-def _lowpass(sos, st, primed, i, ch, x):
-    """`LowPassBatch` for channel ch of condition i: one sample x through the sections (direct form II
-    transposed); the first sample starts the filter at steady state (`_prime`)."""
-    if not primed:
-        xp = x
-        for k in range(sos.shape[0]):
-            b0, b1, b2, a1, a2 = sos[k, 0, i], sos[k, 1, i], sos[k, 2, i], sos[k, 4, i], sos[k, 5, i]
-            gain = (b0 + b1 + b2) / (1.0 + a1 + a2)
-            y = gain * xp
-            z1 = b2 * xp - a2 * y
-            st[k, 1, ch, i] = z1
-            st[k, 0, ch, i] = b1 * xp - a1 * y + z1
-            xp = y
-    for k in range(sos.shape[0]):
-        b0, b1, b2, a1, a2 = sos[k, 0, i], sos[k, 1, i], sos[k, 2, i], sos[k, 4, i], sos[k, 5, i]
-        z0, z1 = st[k, 0, ch, i], st[k, 1, ch, i]
-        y = b0 * x + z0
-        st[k, 0, ch, i] = b1 * x - a1 * y + z1
-        st[k, 1, ch, i] = b2 * x - a2 * y
-        x = y
-    return x
-
-
-@_inline
 def _remainder_2pi(x):
     """engine._remainder_2pi (math.remainder(x, 2π), exactly)."""
     r = np.fmod(x, _TWO_PI)
     return r - _TWO_PI if r > math.pi else (r + _TWO_PI if r < -math.pi else r)
 
 
+# --- the lanes -------------------------------------------------------------------------------------------
+# A tick walks the conditions in blocks of W lanes. Each block's numbers live in one scratch array `buf`, a row
+# of W per quantity (buf[row * W + w]: 1-D, so that the rows' distances are constants LLVM can see; a 2-D
+# array's stride is read at run time). The heavy math runs as loops over the W lanes innermost, which LLVM
+# turns into SIMD instructions: no calls in them (no libm, no hypot or isfinite, no array passed to a helper:
+# that costs reference counting calls), no inner loops carrying values.
+W = 8
+# rows gathered from the state and the parameters
+QT, QC, QDC, CAP, OFF, DD = 0, 7, 14, 21, 28, 35  # q_t, q_cmd, qd_cmd, the speed cap, calibration offsets, d (7 each)
+MM, RV, GP = 42, 45, 57  # m (3), the valve rows r[c, col] at RV + 4c + col (12), the grasp point (3)
+BIAS, NOISE, LIM = 60, 66, 72  # (6 each)
+DT, POS, TOOL, STIFF, KN, RG, RVR, CAPT, MAXT = 78, 79, 80, 81, 82, 83, 84, 85, 86
+# the sense stage: joint angles, a chain's axes and origins (21 each) and running frame (x, y, z, p: 12)
+QA, AX, OR, FR = 87, 94, 115, 136
+DN, FIN, VS, SAT, BAD, MN = 148, 155, 156, 162, 163, 164  # d_new (7), finite, the reading (6), flags, −R_V τ (3)
+# the correction stage
+BT, RL, B0, RR, MR, SPIN = 167, 168, 169, 170, 171, 174
+XA, ZA, N1, N2, ZC, RP = 175, 178, 181, 182, 183, 186  # T_G^V's x and z columns (3 each), n, z_G (3), ‖τ × z_G‖
+OM, A, B, ATA, LL, OK, Y, X = 187, 190, 226, 232, 268, 304, 305, 311  # Ω (3), a (6 × 6), b, aᵀa, its factor
+ND1, ND2 = 317, 318
+ROWS = 319
+
+# sin and cos for the lanes: fdlibm's kernels (k_sin.c, k_cos.c; minimax on |r| ≤ π/4) after a three-part
+# Cody–Waite reduction by π/2 (e_rem_pio2.c's pio2_1..3, 33 bits each: k·pio2_i is exact for |k| < 2²⁰).
+# Within 1 ulp of libm's, or 1e-26 near a zero (tests/test_sweep.py); libm's are calls no loop can vectorize.
+_INVPIO2 = 6.36619772367581382433e-01
+_PIO2_1, _PIO2_2, _PIO2_3 = 1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624871116645580e-21
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+
+
 @_inline
-def _commit(i, s, t_s, sc, st, prm, trace, slots):
-    """The end of condition i's correction tick s once its command passed the checks (the numpy loop's
-    `ok`): the command, the trace row, the peaks, the stop rule and the budget. True when it ends here."""
-    q_cmd, qd_cmd, theta_u, peak_tau, peak_rate, first_logged, last_logged, below_since = st
-    qd, q_next, n1, n2, tx, ty, beta, rpb, radius, tau_xy, v_lyap, v_dot, theta, t_c, first = sc
-    dt, duration, stop_radius, stop_hold, stop_min = prm
+def _sincos(x):
+    """(sin x, cos x), to libm's 1 ulp for |x| ≤ 1000 (2 ulp seen at 7000); NaN for a non-finite x."""
+    k = np.rint(x * _INVPIO2)
+    r = ((x - k * _PIO2_1) - k * _PIO2_2) - k * _PIO2_3
+    z = r * r
+    sr = r + (z * r) * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
+    hz = 0.5 * z
+    w = 1.0 - hz
+    cr = w + (((1.0 - w) - hz) + z * (z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6)))))))
+    quad = k - 4.0 * np.floor(k * 0.25)  # k mod 4, NaN for a NaN k
+    s = sr if quad == 0.0 else (cr if quad == 1.0 else (-sr if quad == 2.0 else -cr))
+    c = cr if quad == 0.0 else (-sr if quad == 1.0 else (-cr if quad == 2.0 else sr))
+    nan = x - x
+    return (s, c) if quad == quad else (nan, nan)
+
+
+@_inline
+def _chain_lanes(buf, tool_row):
+    """`_chain` for the W lanes' angles buf[QA:QA+7]: axes → AX, origins → OR, the flange frame → FR, and the
+    tool point (with buf[tool_row]) → FR + 9."""
+    for w in range(W):
+        buf[FR * W + w], buf[(FR + 1) * W + w], buf[(FR + 2) * W + w] = 1.0, 0.0, 0.0  # base → 0: Rx(π)
+        buf[(FR + 3) * W + w], buf[(FR + 4) * W + w], buf[(FR + 5) * W + w] = 0.0, -1.0, 0.0
+        buf[(FR + 6) * W + w], buf[(FR + 7) * W + w], buf[(FR + 8) * W + w] = 0.0, 0.0, -1.0
+        buf[(FR + 9) * W + w], buf[(FR + 10) * W + w], buf[(FR + 11) * W + w] = 0.0, 0.0, 0.0
     for j in range(7):
-        q_cmd[j, i] = q_next[j, i]
-        qd_cmd[j, i] = qd[j, i]
-    tu = theta_u[i] + _remainder_2pi(theta[i] - theta_u[i])
-    theta_u[i] = theta[i] if first[i] else tu
-    rate = beta[i] * rpb[i]
-    values = (t_s, theta_u[i], n1[i], n2[i], tx[i], ty[i], beta[i], v_lyap[i], v_dot[i], radius[i], rate,
-              math.hypot(n1[i], n2[i]))  # TRACE_ORDER  # fmt: skip
-    for f in range(12):
-        if slots[f] >= 0:
-            trace[slots[f], s, i] = values[f]
-    peak_tau[i] = _nmax(peak_tau[i], tau_xy[i])
-    peak_rate[i] = _nmax(peak_rate[i], rate)
-    if first_logged[i] < 0:
-        first_logged[i] = s
-    last_logged[i] = s
-    tc = t_c[i]
-    ended = tc + dt[i] > duration[i] + 1e-9  # the correction budget
-    # the stop rule: filtered ‖τ_xy‖ below the radius for the hold (and the minimum duration)
-    below_since[i] = (tc if below_since[i] != below_since[i] else below_since[i]) if radius[i] < stop_radius[i] \
-        else math.nan  # fmt: skip
-    if stop_radius[i] > 0.0 and below_since[i] == below_since[i] and tc - below_since[i] >= stop_hold[i] \
-            and tc >= stop_min[i]:  # fmt: skip
-        ended = True
-    return ended
+        th0, dj, last = _TH0[j], _D[j], j == 6
+        for w in range(W):
+            x0, x1, x2 = buf[FR * W + w], buf[(FR + 1) * W + w], buf[(FR + 2) * W + w]
+            y0, y1, y2 = buf[(FR + 3) * W + w], buf[(FR + 4) * W + w], buf[(FR + 5) * W + w]
+            z0, z1, z2 = buf[(FR + 6) * W + w], buf[(FR + 7) * W + w], buf[(FR + 8) * W + w]
+            p0, p1, p2 = buf[(FR + 9) * W + w], buf[(FR + 10) * W + w], buf[(FR + 11) * W + w]
+            buf[(AX + 3 * j) * W + w], buf[(AX + 3 * j + 1) * W + w], buf[(AX + 3 * j + 2) * W + w] = z0, z1, z2
+            buf[(OR + 3 * j) * W + w], buf[(OR + 3 * j + 1) * W + w], buf[(OR + 3 * j + 2) * W + w] = p0, p1, p2
+            s, c = _sincos(buf[(QA + j) * W + w] + th0)
+            buf[(FR + 9) * W + w] = p0 + dj * z0
+            buf[(FR + 10) * W + w] = p1 + dj * z1
+            buf[(FR + 11) * W + w] = p2 + dj * z2
+            buf[FR * W + w], buf[(FR + 1) * W + w] = c * x0 + s * y0, c * x1 + s * y1
+            buf[(FR + 2) * W + w] = c * x2 + s * y2
+            u0, u1, u2 = s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2  # α = π/2; the last joint: α = π
+            buf[(FR + 3) * W + w] = u0 if last else z0
+            buf[(FR + 4) * W + w] = u1 if last else z1
+            buf[(FR + 5) * W + w] = u2 if last else z2
+            buf[(FR + 6) * W + w] = -z0 if last else u0
+            buf[(FR + 7) * W + w] = -z1 if last else u1
+            buf[(FR + 8) * W + w] = -z2 if last else u2
+    for w in range(W):
+        t = buf[(tool_row) * W + w]
+        buf[(FR + 9) * W + w] += t * buf[(FR + 6) * W + w]
+        buf[(FR + 10) * W + w] += t * buf[(FR + 7) * W + w]
+        buf[(FR + 11) * W + w] += t * buf[(FR + 8) * W + w]
+
+
+@_inline
+def _rt(rv, v0, v1, v2):
+    """R_Vᵀ v for R_V's rows rv (9 numbers: the lanes' helpers take numbers, not arrays)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rv
+    return r00 * v0 + r10 * v1 + r20 * v2, r01 * v0 + r11 * v1 + r21 * v2, r02 * v0 + r12 * v1 + r22 * v2
+
+
+@_inline
+def _unit_angle(sy, cx):
+    """(cos, sin) of atan2(sy, cx) without the atan2: the point normalised ((1, 0) at the origin, as atan2)."""
+    h2 = sy * sy + cx * cx
+    h = math.sqrt(h2)
+    return (1.0, 0.0) if h2 == 0.0 else (cx / h, sy / h)
+
+
+@_inline
+def _read(y, lim, max_torque, torque):
+    """One channel of the sensor's reading y, clipped at its range lim: (the reading, saturated, a bad torque)."""
+    vc = -lim if y < -lim else (lim if y > lim else y)
+    return vc, abs(y) >= lim, torque & ((vc - vc != 0.0) | (abs(vc) > max_torque))  # vc − vc ≠ 0: not finite
+
+
+@_inline
+def _sense_lanes(buf, first_grasp):
+    """The sense half of a tick for the W lanes (the scalar tick's, from `advance_batch` to the sensor's
+    trips): q_t moves, the true chain, the deflection, the contact (eqs. 4–13) and the reading."""
+    for j in range(7):  # the arm advances toward its goal; the true joints (with the offsets) deflect
+        for w in range(W):
+            qt, dti = buf[(QT + j) * W + w], buf[DT * W + w]
+            lim = buf[(CAP + j) * W + w] * dti
+            e = buf[(QC + j) * W + w] - qt
+            moved = qt + (lim if e > lim else (-lim if e < -lim else e))
+            qt = moved if buf[POS * W + w] != 0.0 else qt + buf[(QDC + j) * W + w] * dti
+            buf[(QT + j) * W + w] = qt
+            buf[(QA + j) * W + w] = (qt + buf[(OFF + j) * W + w]) + buf[(DD + j) * W + w]
+    _chain_lanes(buf, TOOL)
+    for w in range(W):
+        buf[FIN * W + w] = 1.0
+    for j in range(7):  # Jᵀw / K for a pure torque; rigid arms (K = 0) do not deflect
+        for w in range(W):
+            kj = buf[STIFF * W + w]
+            dj = (buf[(AX + 3 * j) * W + w] * buf[MM * W + w] + buf[(AX + 3 * j + 1) * W + w] * buf[(MM + 1) * W + w]
+                  + buf[(AX + 3 * j + 2) * W + w] * buf[(MM + 2) * W + w]) / (kj if kj != 0.0 else 1.0)  # fmt: skip
+            dn = dj if kj != 0.0 else 0.0
+            buf[(DN + j) * W + w] = dn
+            qn = buf[(QT + j) * W + w] + dn
+            buf[FIN * W + w] = buf[FIN * W + w] if qn - qn == 0.0 else 0.0  # finite (isfinite is a call)
+    for w in range(W):  # the valve pushes back (`tool_in_valve_batch`, `contact_batch`)
+        r00, r01, r02 = buf[RV * W + w], buf[(RV + 1) * W + w], buf[(RV + 2) * W + w]  # R_V's rows
+        r10, r11, r12 = buf[(RV + 4) * W + w], buf[(RV + 5) * W + w], buf[(RV + 6) * W + w]
+        r20, r21, r22 = buf[(RV + 8) * W + w], buf[(RV + 9) * W + w], buf[(RV + 10) * W + w]
+        rv = (r00, r01, r02, r10, r11, r12, r20, r21, r22)
+        gx0, gx1, gx2 = _rt(rv, buf[FR * W + w], buf[(FR + 1) * W + w], buf[(FR + 2) * W + w])
+        gz0, gz1, gz2 = _rt(rv, buf[(FR + 6) * W + w], buf[(FR + 7) * W + w], buf[(FR + 8) * W + w])
+        pv0, pv1, pv2 = _rt(rv, buf[(FR + 9) * W + w] - buf[(RV + 3) * W + w],
+                            buf[(FR + 10) * W + w] - buf[(RV + 7) * W + w],
+                            buf[(FR + 11) * W + w] - buf[(RV + 11) * W + w])
+        g0 = pv0 if first_grasp else buf[GP * W + w]  # the fingers close on the first grasp tick, where the tool is
+        g1 = pv1 if first_grasp else buf[(GP + 1) * W + w]
+        g2 = pv2 if first_grasp else buf[(GP + 2) * W + w]
+        buf[GP * W + w], buf[(GP + 1) * W + w], buf[(GP + 2) * W + w] = g0, g1, g2
+        px, py, pz = pv0 - g0, pv1 - g1, pv2 - g2
+        # the valve frame (eqs. 1–2) and the spin angle θ, as cos θ and sin θ
+        n1, n2 = gz0 / gz2, gz1 / gz2
+        sq = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
+        r1 = math.sqrt(n2 * n2 + 1.0)
+        r1s = r1 * sq
+        xg0, xg1, xg2, yg0, yg1, yg2 = (1.0 + n2 * n2) / r1s, -n1 * n2 / r1s, -n1 / r1s, 0.0, 1.0 / r1, -n2 / r1
+        ct, st_ = _unit_angle(gx0 * yg0 + gx1 * yg1 + gx2 * yg2, gx0 * xg0 + gx1 * xg1 + gx2 * xg2)
+        k, rg = buf[KN * W + w], buf[RG * W + w]
+        a0, a1, a2 = rg * (ct * xg0 + st_ * yg0), rg * (ct * xg1 + st_ * yg1), rg * (ct * xg2 + st_ * yg2)
+        ca, sa = _unit_angle(a1, a0)  # α*, eq. 10
+        v0, v1 = buf[RVR * W + w] * ca, buf[RVR * W + w] * sa
+        cg0, cg1, cg2 = a0 + px, a1 + py, a2 + pz  # eq. 4, the + pair
+        e0, e1, e2 = k * (cg0 - v0), k * (cg1 - v1), k * cg2  # eqs. 11–12
+        c0, c1, c2 = cg1 * e2 - cg2 * e1, cg2 * e0 - cg0 * e2, cg0 * e1 - cg1 * e0  # eq. 13
+        cg0, cg1, cg2 = -a0 + px, -a1 + py, -a2 + pz  # the − pair
+        e0, e1, e2 = k * (cg0 + v0), k * (cg1 + v1), k * cg2
+        c0, c1, c2 = c0 + (cg1 * e2 - cg2 * e1), c1 + (cg2 * e0 - cg0 * e2), c2 + (cg0 * e1 - cg1 * e0)
+        k2 = 2.0 * k
+        touch = (math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) <= buf[CAPT * W + w]) & (gz2 > 0.0)
+        clean0, clean1, clean2 = (k2 * px, k2 * py, k2 * pz) if touch else (0.0, 0.0, 0.0)
+        clean3, clean4, clean5 = ((0.0 + c0, 0.0 + c1, 0.0 + c2) if touch else (0.0, 0.0, 0.0))
+        mt = buf[MAXT * W + w]  # the sensor reads it; `check_sensor` and `check_arm`
+        y0 = clean0 + buf[BIAS * W + w] + buf[NOISE * W + w]
+        buf[VS * W + w], s0, _ = _read(y0, buf[LIM * W + w], mt, False)
+        y1 = clean1 + buf[(BIAS + 1) * W + w] + buf[(NOISE + 1) * W + w]
+        buf[(VS + 1) * W + w], s1, _ = _read(y1, buf[(LIM + 1) * W + w], mt, False)
+        y2 = clean2 + buf[(BIAS + 2) * W + w] + buf[(NOISE + 2) * W + w]
+        buf[(VS + 2) * W + w], s2, _ = _read(y2, buf[(LIM + 2) * W + w], mt, False)
+        y3 = clean3 + buf[(BIAS + 3) * W + w] + buf[(NOISE + 3) * W + w]
+        buf[(VS + 3) * W + w], s3, b3 = _read(y3, buf[(LIM + 3) * W + w], mt, True)
+        y4 = clean4 + buf[(BIAS + 4) * W + w] + buf[(NOISE + 4) * W + w]
+        buf[(VS + 4) * W + w], s4, b4 = _read(y4, buf[(LIM + 4) * W + w], mt, True)
+        y5 = clean5 + buf[(BIAS + 5) * W + w] + buf[(NOISE + 5) * W + w]
+        buf[(VS + 5) * W + w], s5, b5 = _read(y5, buf[(LIM + 5) * W + w], mt, True)
+        sat = s0 | s1 | s2 | s3 | s4 | s5
+        bad = b3 | b4 | b5  # the torques'
+        buf[SAT * W + w] = 1.0 if sat else 0.0
+        buf[BAD * W + w] = 1.0 if (bad | sat) else 0.0
+        for c in range(3):  # the torque −R_V τ the arm takes
+            buf[(MN + c) * W + w] = buf[(RV + 4 * c) * W + w] * -clean3 + buf[(RV + 4 * c + 1) * W + w] * -clean4 \
+                + buf[(RV + 4 * c + 2) * W + w] * -clean5  # fmt: skip
+
+
+@_inline
+def _cholesky6(g00, g01, g02, g03, g04, g05, g11, g12, g13, g14, g15, g22, g23, g24, g25, g33, g34, g35, g44, g45,
+               g55):
+    """UᵀU = g for g symmetric 6 × 6 (its upper triangle, row by row): U's upper triangle, row by row; a NaN
+    or a diagonal ≤ 0 where g is not positive definite."""
+    u00 = math.sqrt(g00)
+    u01 = g01 / u00
+    u02 = g02 / u00
+    u03 = g03 / u00
+    u04 = g04 / u00
+    u05 = g05 / u00
+    u11 = math.sqrt(g11 - u01 * u01)
+    u12 = (g12 - u01 * u02) / u11
+    u13 = (g13 - u01 * u03) / u11
+    u14 = (g14 - u01 * u04) / u11
+    u15 = (g15 - u01 * u05) / u11
+    u22 = math.sqrt(g22 - u02 * u02 - u12 * u12)
+    u23 = (g23 - u02 * u03 - u12 * u13) / u22
+    u24 = (g24 - u02 * u04 - u12 * u14) / u22
+    u25 = (g25 - u02 * u05 - u12 * u15) / u22
+    u33 = math.sqrt(g33 - u03 * u03 - u13 * u13 - u23 * u23)
+    u34 = (g34 - u03 * u04 - u13 * u14 - u23 * u24) / u33
+    u35 = (g35 - u03 * u05 - u13 * u15 - u23 * u25) / u33
+    u44 = math.sqrt(g44 - u04 * u04 - u14 * u14 - u24 * u24 - u34 * u34)
+    u45 = (g45 - u04 * u05 - u14 * u15 - u24 * u25 - u34 * u35) / u44
+    u55 = math.sqrt(g55 - u05 * u05 - u15 * u15 - u25 * u25 - u35 * u35 - u45 * u45)
+    return (u00, u01, u02, u03, u04, u05, u11, u12, u13, u14, u15, u22, u23, u24, u25, u33, u34, u35, u44, u45, u55)
+
+
+@_inline
+def _solve_lanes(buf):
+    """eq. 20's plain solve for the W lanes: a x = b through aᵀa x = aᵀb by Cholesky (where this solve is taken
+    a's condition number is below σ_max/σ₀, so squaring it costs a few of 16 digits), and OK where aᵀa − σ₀²I is
+    positive definite (σ_min(a) > σ₀: `kin._well_conditioned_batch`'s test; elsewhere the scalar loop takes the
+    damped route). One loop over the lanes with every number in a register, written out entry by entry: LLVM
+    vectorizes it, and not the loops over the entries it replaces (their rows' distances are not constants)."""
+    for w in range(W):
+        a00, a01, a02, a03, a04, a05 = (buf[(A + 0) * W + w], buf[(A + 1) * W + w], buf[(A + 2) * W + w],
+                                        buf[(A + 3) * W + w], buf[(A + 4) * W + w], buf[(A + 5) * W + w])
+        a10, a11, a12, a13, a14, a15 = (buf[(A + 6) * W + w], buf[(A + 7) * W + w], buf[(A + 8) * W + w],
+                                        buf[(A + 9) * W + w], buf[(A + 10) * W + w], buf[(A + 11) * W + w])
+        a20, a21, a22, a23, a24, a25 = (buf[(A + 12) * W + w], buf[(A + 13) * W + w], buf[(A + 14) * W + w],
+                                        buf[(A + 15) * W + w], buf[(A + 16) * W + w], buf[(A + 17) * W + w])
+        a30, a31, a32, a33, a34, a35 = (buf[(A + 18) * W + w], buf[(A + 19) * W + w], buf[(A + 20) * W + w],
+                                        buf[(A + 21) * W + w], buf[(A + 22) * W + w], buf[(A + 23) * W + w])
+        a40, a41, a42, a43, a44, a45 = (buf[(A + 24) * W + w], buf[(A + 25) * W + w], buf[(A + 26) * W + w],
+                                        buf[(A + 27) * W + w], buf[(A + 28) * W + w], buf[(A + 29) * W + w])
+        a50, a51, a52, a53, a54, a55 = (buf[(A + 30) * W + w], buf[(A + 31) * W + w], buf[(A + 32) * W + w],
+                                        buf[(A + 33) * W + w], buf[(A + 34) * W + w], buf[(A + 35) * W + w])
+        b0, b1, b2, b3, b4, b5 = (buf[(B + 0) * W + w], buf[(B + 1) * W + w], buf[(B + 2) * W + w],
+                                  buf[(B + 3) * W + w], buf[(B + 4) * W + w], buf[(B + 5) * W + w])
+        # aᵀa's upper triangle and aᵀb, each entry summed over the rows in order
+        g00 = a00 * a00 + a10 * a10 + a20 * a20 + a30 * a30 + a40 * a40 + a50 * a50
+        g01 = a00 * a01 + a10 * a11 + a20 * a21 + a30 * a31 + a40 * a41 + a50 * a51
+        g02 = a00 * a02 + a10 * a12 + a20 * a22 + a30 * a32 + a40 * a42 + a50 * a52
+        g03 = a00 * a03 + a10 * a13 + a20 * a23 + a30 * a33 + a40 * a43 + a50 * a53
+        g04 = a00 * a04 + a10 * a14 + a20 * a24 + a30 * a34 + a40 * a44 + a50 * a54
+        g05 = a00 * a05 + a10 * a15 + a20 * a25 + a30 * a35 + a40 * a45 + a50 * a55
+        g11 = a01 * a01 + a11 * a11 + a21 * a21 + a31 * a31 + a41 * a41 + a51 * a51
+        g12 = a01 * a02 + a11 * a12 + a21 * a22 + a31 * a32 + a41 * a42 + a51 * a52
+        g13 = a01 * a03 + a11 * a13 + a21 * a23 + a31 * a33 + a41 * a43 + a51 * a53
+        g14 = a01 * a04 + a11 * a14 + a21 * a24 + a31 * a34 + a41 * a44 + a51 * a54
+        g15 = a01 * a05 + a11 * a15 + a21 * a25 + a31 * a35 + a41 * a45 + a51 * a55
+        g22 = a02 * a02 + a12 * a12 + a22 * a22 + a32 * a32 + a42 * a42 + a52 * a52
+        g23 = a02 * a03 + a12 * a13 + a22 * a23 + a32 * a33 + a42 * a43 + a52 * a53
+        g24 = a02 * a04 + a12 * a14 + a22 * a24 + a32 * a34 + a42 * a44 + a52 * a54
+        g25 = a02 * a05 + a12 * a15 + a22 * a25 + a32 * a35 + a42 * a45 + a52 * a55
+        g33 = a03 * a03 + a13 * a13 + a23 * a23 + a33 * a33 + a43 * a43 + a53 * a53
+        g34 = a03 * a04 + a13 * a14 + a23 * a24 + a33 * a34 + a43 * a44 + a53 * a54
+        g35 = a03 * a05 + a13 * a15 + a23 * a25 + a33 * a35 + a43 * a45 + a53 * a55
+        g44 = a04 * a04 + a14 * a14 + a24 * a24 + a34 * a34 + a44 * a44 + a54 * a54
+        g45 = a04 * a05 + a14 * a15 + a24 * a25 + a34 * a35 + a44 * a45 + a54 * a55
+        g55 = a05 * a05 + a15 * a15 + a25 * a25 + a35 * a35 + a45 * a45 + a55 * a55
+        y0 = a00 * b0 + a10 * b1 + a20 * b2 + a30 * b3 + a40 * b4 + a50 * b5
+        y1 = a01 * b0 + a11 * b1 + a21 * b2 + a31 * b3 + a41 * b4 + a51 * b5
+        y2 = a02 * b0 + a12 * b1 + a22 * b2 + a32 * b3 + a42 * b4 + a52 * b5
+        y3 = a03 * b0 + a13 * b1 + a23 * b2 + a33 * b3 + a43 * b4 + a53 * b5
+        y4 = a04 * b0 + a14 * b1 + a24 * b2 + a34 * b3 + a44 * b4 + a54 * b5
+        y5 = a05 * b0 + a15 * b1 + a25 * b2 + a35 * b3 + a45 * b4 + a55 * b5
+        s0 = _SIGMA0 * _SIGMA0
+        v = _cholesky6(g00 - s0, g01, g02, g03, g04, g05, g11 - s0, g12, g13, g14, g15, g22 - s0, g23, g24, g25,
+                       g33 - s0, g34, g35, g44 - s0, g45, g55 - s0)
+        ok = (v[0] > 0.0) & (v[6] > 0.0) & (v[11] > 0.0) & (v[15] > 0.0) & (v[18] > 0.0) & (v[20] > 0.0)
+        (u00, u01, u02, u03, u04, u05, u11, u12, u13, u14, u15, u22, u23, u24, u25, u33, u34, u35, u44, u45, u55) = (
+            _cholesky6(g00, g01, g02, g03, g04, g05, g11, g12, g13, g14, g15, g22, g23, g24, g25, g33, g34, g35, g44,
+                       g45, g55))
+        z0 = y0 / u00  # Uᵀz = aᵀb
+        z1 = (y1 - u01 * z0) / u11
+        z2 = (y2 - u02 * z0 - u12 * z1) / u22
+        z3 = (y3 - u03 * z0 - u13 * z1 - u23 * z2) / u33
+        z4 = (y4 - u04 * z0 - u14 * z1 - u24 * z2 - u34 * z3) / u44
+        z5 = (y5 - u05 * z0 - u15 * z1 - u25 * z2 - u35 * z3 - u45 * z4) / u55
+        x5 = z5 / u55  # U x = z
+        x4 = (z4 - u45 * x5) / u44
+        x3 = (z3 - u34 * x4 - u35 * x5) / u33
+        x2 = (z2 - u23 * x3 - u24 * x4 - u25 * x5) / u22
+        x1 = (z1 - u12 * x2 - u13 * x3 - u14 * x4 - u15 * x5) / u11
+        x0 = (z0 - u01 * x1 - u02 * x2 - u03 * x3 - u04 * x4 - u05 * x5) / u00
+        buf[(X + 0) * W + w], buf[(X + 1) * W + w], buf[(X + 2) * W + w] = x0, x1, x2
+        buf[(X + 3) * W + w], buf[(X + 4) * W + w], buf[(X + 5) * W + w] = x3, x4, x5
+        buf[OK * W + w] = 1.0 if ok else 0.0
+
+
+
+@_inline
+def _correct_lanes(buf):
+    """The geometry, β's rate limit, the law (eqs. 14–18) and eq. 20's matrices and plain solve for the W lanes,
+    at the angles buf[QA:QA+7] (the measured joints q_t + d_new). OK: σ_min(a) > σ₀ (else the scalar loop takes
+    the damped route)."""
+    for j in range(7):  # the measured joints q_t + d_new
+        for w in range(W):
+            buf[(QA + j) * W + w] = buf[(QT + j) * W + w] + buf[(DN + j) * W + w]
+    _chain_lanes(buf, TOOL)
+    for w in range(W):
+        r00, r01, r02 = buf[RV * W + w], buf[(RV + 1) * W + w], buf[(RV + 2) * W + w]  # R_V's rows
+        r10, r11, r12 = buf[(RV + 4) * W + w], buf[(RV + 5) * W + w], buf[(RV + 6) * W + w]
+        r20, r21, r22 = buf[(RV + 8) * W + w], buf[(RV + 9) * W + w], buf[(RV + 10) * W + w]
+        rv = (r00, r01, r02, r10, r11, r12, r20, r21, r22)
+        xa0, xa1, xa2 = _rt(rv, buf[FR * W + w], buf[(FR + 1) * W + w], buf[(FR + 2) * W + w])
+        za0, za1, za2 = _rt(rv, buf[(FR + 6) * W + w], buf[(FR + 7) * W + w], buf[(FR + 8) * W + w])
+        buf[XA * W + w], buf[(XA + 1) * W + w], buf[(XA + 2) * W + w] = xa0, xa1, xa2
+        buf[ZA * W + w], buf[(ZA + 1) * W + w], buf[(ZA + 2) * W + w] = za0, za1, za2
+        m1n, m2n = za0 / za2, za1 / za2
+        buf[N1 * W + w], buf[N2 * W + w] = m1n, m2n
+        t0, t1, t2 = buf[(VS + 3) * W + w], buf[(VS + 4) * W + w], 0.0  # τx, τy: eq. 30 drops τ_z
+        sq = math.sqrt(m1n * m1n + m2n * m2n + 1.0)
+        zc0, zc1, zc2 = m1n / sq, m2n / sq, 1.0 / sq
+        buf[ZC * W + w], buf[(ZC + 1) * W + w], buf[(ZC + 2) * W + w] = zc0, zc1, zc2
+        cr0, cr1, cr2 = t1 * zc2 - t2 * zc1, t2 * zc0 - t0 * zc2, t0 * zc1 - t1 * zc0
+        rp = math.sqrt(cr0 * cr0 + cr1 * cr1 + cr2 * cr2)  # ‖τ × z_G‖
+        buf[RP * W + w] = rp
+        bt, b0, rr = buf[BT * W + w], buf[B0 * W + w], buf[RR * W + w]
+        rr_new = _nmax(rr, b0 * rp)  # AdmittanceBatch.limit
+        limited = _nmax(b0, rr_new / rp) if bt * rp > rr_new else bt
+        rl = buf[RL * W + w] != 0.0
+        buf[RR * W + w] = rr_new if rl else rr
+        bt = limited if rl else bt
+        bt = buf[MR * W + w] / rp if rp * bt > buf[MR * W + w] else bt
+        buf[BT * W + w] = bt
+        za, zb, zc = zc0, zc1, zc2  # eqs. 14–18 (omega_in_valve_batch)
+        zda, zdb, zdc = -bt * (t1 * zc - t2 * zb), -bt * (t2 * za - t0 * zc), -bt * (t0 * zb - t1 * za)  # eq. 14
+        norm = math.sqrt(zc * zc + zb * zb)  # hypot: a call, which no loop vectorizes
+        yb, yc = zc / norm, -zb / norm
+        ytdb, ytdc = zdc, -zdb
+        proj = yb * ytdb + yc * ytdc
+        ydb, ydc = (ytdb - yb * proj) / norm, (ytdc - yc * proj) / norm  # eq. 15
+        xa, xb, xc = yb * zc - yc * zb, yc * za - 0.0 * zc, 0.0 * zb - yb * za
+        xda = (ydb * zc - ydc * zb) + (yb * zdc - yc * zdb)  # eq. 16
+        xdb = (ydc * za - 0.0 * zc) + (yc * zda - 0.0 * zdc)
+        xdc = (0.0 * zb - ydb * za) + (0.0 * zdb - yb * zda)
+        w0 = 0.0 + 0.5 * (xb * xdc - xc * xdb) + 0.5 * (yb * ydc - yc * ydb) + 0.5 * (zb * zdc - zc * zdb)  # 17–18
+        w1 = 0.0 + 0.5 * (xc * xda - xa * xdc) + 0.5 * (yc * 0.0 - 0.0 * ydc) + 0.5 * (zc * zda - za * zdc)
+        w2 = 0.0 + 0.5 * (xa * xdb - xb * xda) + 0.5 * (0.0 * ydb - yb * 0.0) + 0.5 * (za * zdb - zb * zda)
+        for c in range(3):
+            buf[(B + 3 + c) * W + w] = buf[(RV + 4 * c) * W + w] * w0 + buf[(RV + 4 * c + 1) * W + w] * w1 \
+                + buf[(RV + 4 * c + 2) * W + w] * w2  # eq. 19: R_V Ω^∨
+        buf[ND1 * W + w] = (zda * zc - za * zdc) / (zc * zc)  # n_dot_batch: the same ż
+        buf[ND2 * W + w] = (zdb * zc - zb * zdc) / (zc * zc)
+    for j in range(7):  # eq. 20: the Jacobian's first six columns; joint 7 spins the gripper
+        for w in range(W):
+            ax0, ax1, ax2 = buf[(AX + 3 * j) * W + w], buf[(AX + 3 * j + 1) * W + w], buf[(AX + 3 * j + 2) * W + w]
+            r0 = buf[(FR + 9) * W + w] - buf[(OR + 3 * j) * W + w]
+            r1 = buf[(FR + 10) * W + w] - buf[(OR + 3 * j + 1) * W + w]
+            r2 = buf[(FR + 11) * W + w] - buf[(OR + 3 * j + 2) * W + w]
+            l0, l1, l2 = ax1 * r2 - ax2 * r1, ax2 * r0 - ax0 * r2, ax0 * r1 - ax1 * r0
+            if j < 6:
+                buf[(A + j) * W + w], buf[(A + 6 + j) * W + w], buf[(A + 12 + j) * W + w] = l0, l1, l2
+                buf[(A + 18 + j) * W + w], buf[(A + 24 + j) * W + w], buf[(A + 30 + j) * W + w] = ax0, ax1, ax2
+            else:
+                qd7 = -buf[SPIN * W + w]
+                buf[B * W + w], buf[(B + 1) * W + w], buf[(B + 2) * W + w] = -l0 * qd7, -l1 * qd7, -l2 * qd7
+    _solve_lanes(buf)
 
 
 @_jit
@@ -262,6 +540,54 @@ def _tick(commit_only, s, alive, event, first_tick, period_ns, t_end_grasp, in_g
     must do (EV_*), and the scratch `sc` with this tick's values. Conditions with an event do not commit.
     `commit_only`: finish tick s for the conditions whose event Python set to EV_COMMIT (EV_FINISHED where
     they end, EV_NONE elsewhere), from `sc`, and nothing else."""
+    qd, q_next, n1, n2, tx, ty, beta, rpb, radius, tau_xy, v_lyap, v_dot, theta, t_c, first = sc
+    _, _, theta_u, peak_tau, peak_rate, first_logged, last_logged, below_since = st  # q_cmd, qd_cmd: the arguments
+    dt, duration, stop_radius, stop_hold, stop_min = prm
+    n = q_t.shape[1]
+    if not commit_only:
+        _lanes_tick(s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, in_correct, t_start, q_t, q_cmd,
+                    qd_cmd, d, m, grasp_point, arm, contact, sensor, noise, sos, lp_state, primed, adm, adm_state, law,
+                    z_ref, n_ref, sc, v, q_bad, gv22)  # fmt: skip
+    # the commit: the end of each condition's correction tick once its command passed the checks (the numpy
+    # loop's `ok`): the command, the trace row, the peaks, the stop rule and the budget. Written here, not in
+    # a helper: an inlined helper's array arguments cost two atomic reference counts each, a call
+    for i in range(n):
+        if event[i] != EV_COMMIT:
+            continue
+        t_s = ((first_tick[i] + s) * period_ns[i]) * 1e-9
+        for j in range(7):
+            q_cmd[j, i] = q_next[j, i]
+            qd_cmd[j, i] = qd[j, i]
+        tu = theta_u[i] + _remainder_2pi(theta[i] - theta_u[i])
+        theta_u[i] = theta[i] if first[i] else tu
+        rate = beta[i] * rpb[i]
+        values = (t_s, theta_u[i], n1[i], n2[i], tx[i], ty[i], beta[i], v_lyap[i], v_dot[i], radius[i], rate,
+                  math.hypot(n1[i], n2[i]))  # TRACE_ORDER  # fmt: skip
+        for f in range(12):
+            if slots[f] >= 0:
+                trace[slots[f], s, i] = values[f]
+        peak_tau[i] = _nmax(peak_tau[i], tau_xy[i])
+        peak_rate[i] = _nmax(peak_rate[i], rate)
+        if first_logged[i] < 0:
+            first_logged[i] = s
+        last_logged[i] = s
+        tc = t_c[i]
+        ended = tc + dt[i] > duration[i] + 1e-9  # the correction budget
+        # the stop rule: filtered ‖τ_xy‖ below the radius for the hold (and the minimum duration)
+        below_since[i] = (tc if below_since[i] != below_since[i] else below_since[i]) \
+            if radius[i] < stop_radius[i] else math.nan  # fmt: skip
+        if stop_radius[i] > 0.0 and below_since[i] == below_since[i] and tc - below_since[i] >= stop_hold[i] \
+                and tc >= stop_min[i]:  # fmt: skip
+            ended = True
+        event[i] = EV_FINISHED if ended else EV_NONE
+
+
+@_jit
+def _lanes_tick(s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, in_correct, t_start, q_t, q_cmd,
+                qd_cmd, d, m, grasp_point, arm, contact, sensor, noise, sos, lp_state, primed, adm, adm_state, law,
+                z_ref, n_ref, sc, v, q_bad, gv22):  # fmt: skip
+    """Tick s up to its commits: the lanes' sense and correction halves, and what each condition's ends need
+    (events; EV_COMMIT where the command passed the cheap checks)."""
     dt, cap, position_mode, offsets, tool, stiffness, max_joint_speed, cos_limit = arm
     r, k_n, r_g, r_v, capture = contact
     bias, limit, max_torque = sensor
@@ -270,194 +596,168 @@ def _tick(commit_only, s, alive, event, first_tick, period_ns, t_end_grasp, in_g
     spin = law
     qd, q_next, n1, n2, tx, ty, beta, rpb, radius, tau_xy, v_lyap, v_dot, theta, t_c, first = sc
     n = q_t.shape[1]
-    axes = np.empty((7, 3))
-    origins = np.empty((7, 3))
-    cols = np.empty((3, 3))
-    p = np.empty(3)
-    qq = np.empty(7)
-    qm = np.empty(7)
+    buf = np.zeros(ROWS * W)  # 1-D: buf[row * W + w], a stride LLVM knows (a 2-D array's is read at run time)
+    lane = np.empty(W, dtype=np.int64)  # the condition in each lane, −1: none
     a = np.empty((6, 6))
     b = np.empty(6)
     x = np.empty(6)
     ata = np.empty((6, 6))
     aug = np.empty((6, 7))
-    for i in range(n):
-        if commit_only:
-            if event[i] == EV_COMMIT:
-                t_s = ((first_tick[i] + s) * period_ns[i]) * 1e-9
-                event[i] = EV_FINISHED if _commit(i, s, t_s, sc, st, prm, trace, slots) else EV_NONE
+    for base in range(0, n, W):  # n: a whole number of blocks (grasp_and_correct pads)
+        live = 0
+        for w in range(W):  # the live conditions' lanes (the others compute on their numbers too, unused)
+            i = base + w
+            event[i] = EV_NONE
+            lane[w] = i if alive[i] else -1
+            live += 1 if alive[i] else 0
+        if live == 0:
             continue
-        event[i] = EV_NONE
-        if not alive[i]:
-            continue
-        t_s = ((first_tick[i] + s) * period_ns[i]) * 1e-9
-        # sense: the arm advances toward its goal (`advance_batch`), its true joints (with the calibration
-        # offsets) deflect under the last contact torque (`chain_batch`, `deflection_batch`)
-        dti = dt[i]
+        # gather: each row a contiguous copy of W conditions (the arrays are padded to whole blocks), which
+        # vectorizes; a lane at a time, the stages' vector loads would each wait on W scalar stores
         for j in range(7):
-            qt = q_t[j, i]
-            if position_mode[i]:
-                lim = cap[j, i] * dti
-                e = q_cmd[j, i] - qt
-                qt = qt + (lim if e > lim else (-lim if e < -lim else e))
-            else:
-                qt = qt + qd_cmd[j, i] * dti
-            q_t[j, i] = qt
-            qq[j] = (qt + offsets[j, i]) + d[j, i]
-        _chain(qq, tool[i], axes, origins, cols, p)
-        m0, m1, m2 = m[0, i], m[1, i], m[2, i]
-        kj = stiffness[i]
-        finite = True
-        for j in range(7):  # Jᵀw / K for a pure torque; rigid arms (K = 0) do not deflect
-            dj = (axes[j, 0] * m0 + axes[j, 1] * m1 + axes[j, 2] * m2) / (kj if kj != 0.0 else 1.0)
-            qq[j] = dj if kj != 0.0 else 0.0  # d_new
-            finite = finite and math.isfinite(q_t[j, i] + qq[j])
-        # the valve pushes back (`tool_in_valve_batch`, `contact_batch`: eqs. 4–13)
-        gx0, gx1, gx2 = _in_valve(r, i, cols[0, 0], cols[0, 1], cols[0, 2])
-        gz0, gz1, gz2 = _in_valve(r, i, cols[2, 0], cols[2, 1], cols[2, 2])
-        pv0, pv1, pv2 = _in_valve(r, i, p[0] - r[0, 3, i], p[1] - r[1, 3, i], p[2] - r[2, 3, i])
-        if s == 0:  # the fingers close on the first grasp tick: they centre the valve where the tool is
-            grasp_point[0, i], grasp_point[1, i], grasp_point[2, i] = pv0, pv1, pv2
-        g0, g1, g2 = grasp_point[0, i], grasp_point[1, i], grasp_point[2, i]
-        px, py, pz = pv0 - g0, pv1 - g1, pv2 - g2
-        f0 = f1 = f2 = c0 = c1 = c2 = 0.0
-        if (math.sqrt(g0 * g0 + g1 * g1 + g2 * g2) <= capture[i]) and (gz2 > 0.0):
-            th, xg0, xg1, xg2, yg0, yg1, yg2 = _spin_angle(gx0, gx1, gx2, gz0, gz1, gz2)
-            k = k_n[i]
-            rg = r_g[i]
-            ct, st_ = math.cos(th), math.sin(th)
-            a0, a1, a2 = rg * (ct * xg0 + st_ * yg0), rg * (ct * xg1 + st_ * yg1), rg * (ct * xg2 + st_ * yg2)
-            alpha = math.atan2(a1, a0)  # α*, eq. 10
-            v0, v1 = r_v[i] * math.cos(alpha), r_v[i] * math.sin(alpha)
-            for sign in (1.0, -1.0):  # the + and − contact pairs, eqs. 5 and 7
-                cg0, cg1, cg2 = sign * a0 + px, sign * a1 + py, sign * a2 + pz  # eq. 4
-                e0, e1, e2 = k * (cg0 - sign * v0), k * (cg1 - sign * v1), k * cg2  # eqs. 11–12
-                c0 = c0 + (cg1 * e2 - cg2 * e1)  # eq. 13
-                c1 = c1 + (cg2 * e0 - cg0 * e2)
-                c2 = c2 + (cg0 * e1 - cg1 * e0)
-            k2 = 2.0 * k
-            f0, f1, f2 = k2 * px, k2 * py, k2 * pz  # f⁺ + f⁻ (eqs. 11–12)
-        # the sensor reads it (`sensor_sample_batch`); `check_sensor` and `check_arm` (`_sensor_trips`)
-        clean = (f0, f1, f2, c0, c1, c2)
-        sat = False
-        for c in range(6):
-            y = clean[c] + bias[c, i] + noise[c, i]
-            lim = limit[c, i]
-            sat = sat or abs(y) >= lim
-            v[c, i] = -lim if y < -lim else (lim if y > lim else y)
-        bad = sat
-        for c in range(3, 6):
-            bad = bad or not math.isfinite(v[c, i]) or abs(v[c, i]) > max_torque[i]
-        q_bad[i] = not finite
-        if bad or not finite:
-            event[i] = EV_TRIP
-            continue
-        for j in range(7):
-            d[j, i] = qq[j]
-        for c in range(3):  # the torque −R_V τ the arm takes
-            m[c, i] = r[c, 0, i] * -c0 + r[c, 1, i] * -c1 + r[c, 2, i] * -c2
-        if not in_correct[i]:
-            # the grasp ends after the tick at which its time is up; the correction starts on the next tick
-            if in_grasp[i] and t_s >= t_end_grasp[i]:
-                in_grasp[i], in_correct[i] = False, True
-            continue
-        # correct: the stop filter, β, the geometry (StepGeometryBatch), the law and eq. 20
-        first[i] = t_start[i] != t_start[i]
-        if first[i]:
-            t_start[i] = t_s
-        t_c[i] = t_s - t_start[i]
-        tx[i], ty[i] = v[3, i], v[4, i]
-        fx = _lowpass(sos, lp_state, primed[i], i, 0, tx[i])
-        fy = _lowpass(sos, lp_state, primed[i], i, 1, ty[i])
-        primed[i] = True
-        radius[i] = math.hypot(fx, fy)
-        tau_xy[i] = math.hypot(tx[i], ty[i])
-        bt = beta0[i]  # AdmittanceBatch.beta
-        if rate_limited[i]:
-            tau_ref[i] = _nmax(tau_ref[i], radius[i])
-            scale = _nmax(radius[i], tau_xy[i])
-            grown = _nmin(beta_max[i], beta0[i] * _nmax(1.0, tau_ref[i] / scale))
-            bt = beta_max[i] if scale <= 0.0 else grown
-        if tau_xy[i] * bt > max_rate[i]:
-            bt = max_rate[i] / tau_xy[i]
-        for j in range(7):
-            qm[j] = q_t[j, i] + qq[j]
-        _chain(qm, tool[i], axes, origins, cols, p)  # at the measured joints q_t + d_new
-        xa0, xa1, xa2 = _in_valve(r, i, cols[0, 0], cols[0, 1], cols[0, 2])  # T_G^V's x and z columns
-        za0, za1, za2 = _in_valve(r, i, cols[2, 0], cols[2, 1], cols[2, 2])
-        if not za2 > 1e-9:  # the tool axis does not face the valve: `haptic_step` raises
-            gv22[i] = za2
-            event[i] = EV_NOT_FACING
-            continue
-        m1n, m2n = za0 / za2, za1 / za2
-        n1[i], n2[i] = m1n, m2n
-        t0, t1, t2 = tx[i], ty[i], 0.0  # eq. 30 drops τ_z
-        sq = math.sqrt(m1n * m1n + m2n * m2n + 1.0)
-        zc0, zc1, zc2 = m1n / sq, m2n / sq, 1.0 / sq
-        cr0, cr1, cr2 = t1 * zc2 - t2 * zc1, t2 * zc0 - t0 * zc2, t0 * zc1 - t1 * zc0
-        rpb[i] = math.sqrt(cr0 * cr0 + cr1 * cr1 + cr2 * cr2)  # ‖τ × z_G‖
-        rp = rpb[i]
-        if rate_limited[i]:  # AdmittanceBatch.limit
-            rate_ref[i] = _nmax(rate_ref[i], beta0[i] * rp)
-            if bt * rp > rate_ref[i]:
-                bt = _nmax(beta0[i], rate_ref[i] / rp)
-        if rp * bt > max_rate[i]:
-            bt = max_rate[i] / rp
-        beta[i] = bt
-        # eqs. 14–18 (omega_in_valve_batch)
-        za, zb, zc = zc0, zc1, zc2
-        zda, zdb, zdc = -bt * (t1 * zc - t2 * zb), -bt * (t2 * za - t0 * zc), -bt * (t0 * zb - t1 * za)  # eq. 14
-        norm = math.hypot(zc, zb)
-        yb, yc = zc / norm, -zb / norm
-        ytdb, ytdc = zdc, -zdb
-        proj = yb * ytdb + yc * ytdc
-        ydb, ydc = (ytdb - yb * proj) / norm, (ytdc - yc * proj) / norm  # eq. 15
-        xa, xb, xc = yb * zc - yc * zb, yc * za - 0.0 * zc, 0.0 * zb - yb * za
-        xda = (ydb * zc - ydc * zb) + (yb * zdc - yc * zdb)  # eq. 16
-        xdb = (ydc * za - 0.0 * zc) + (yc * zda - 0.0 * zdc)
-        xdc = (0.0 * zb - ydb * za) + (0.0 * zdb - yb * zda)
-        w0 = 0.0 + 0.5 * (xb * xdc - xc * xdb) + 0.5 * (yb * ydc - yc * ydb) + 0.5 * (zb * zdc - zc * zdb)  # 17–18
-        w1 = 0.0 + 0.5 * (xc * xda - xa * xdc) + 0.5 * (yc * 0.0 - 0.0 * ydc) + 0.5 * (zc * zda - za * zdc)
-        w2 = 0.0 + 0.5 * (xa * xdb - xb * xda) + 0.5 * (0.0 * ydb - yb * 0.0) + 0.5 * (za * zdb - zb * zda)
-        # eq. 20 (joint_velocities_batch): the Jacobian's first six columns, joint 7 spins the gripper
-        qd7 = -spin[i]
-        for j in range(6):
-            ax0, ax1, ax2 = axes[j, 0], axes[j, 1], axes[j, 2]
-            r0, r1, r2 = p[0] - origins[j, 0], p[1] - origins[j, 1], p[2] - origins[j, 2]
-            a[0, j], a[1, j], a[2, j] = ax1 * r2 - ax2 * r1, ax2 * r0 - ax0 * r2, ax0 * r1 - ax1 * r0
-            a[3, j], a[4, j], a[5, j] = ax0, ax1, ax2
-        ax0, ax1, ax2 = axes[6, 0], axes[6, 1], axes[6, 2]
-        r0, r1, r2 = p[0] - origins[6, 0], p[1] - origins[6, 1], p[2] - origins[6, 2]
-        b[0], b[1], b[2] = -(ax1 * r2 - ax2 * r1) * qd7, -(ax2 * r0 - ax0 * r2) * qd7, -(ax0 * r1 - ax1 * r0) * qd7
+            for w in range(W):
+                buf[(QT + j) * W + w], buf[(QC + j) * W + w] = q_t[j, base + w], q_cmd[j, base + w]
+                buf[(QDC + j) * W + w], buf[(CAP + j) * W + w] = qd_cmd[j, base + w], cap[j, base + w]
+                buf[(OFF + j) * W + w], buf[(DD + j) * W + w] = offsets[j, base + w], d[j, base + w]
         for c in range(3):
-            b[3 + c] = r[c, 0, i] * w0 + r[c, 1, i] * w1 + r[c, 2, i] * w2  # eq. 19: R_V Ω^∨
-        _dls_solve(a, b, x, ata, aug)
-        for j in range(6):
-            qd[j, i] = x[j]
-        qd[6, i] = qd7
-        zd0, zd1, zd2 = zda, zdb, zdc  # n_dot_batch: the same ż
-        nd1, nd2 = (zd0 * zc - za * zd2) / (zc * zc), (zd1 * zc - zb * zd2) / (zc * zc)
-        v_lyap[i] = 0.5 * (m1n * m1n + m2n * m2n)
-        v_dot[i] = m1n * nd1 + m2n * nd2
-        theta[i] = _spin_angle(xa0, xa1, xa2, za0, za1, za2)[0]
-        # the checks' cheap tests (engine: check_correction, check_command, check_position, the velocity cap):
-        # they let every safe command through; Python's scalar checks decide the rest
-        if first[i]:
-            z_ref[0, i], z_ref[1, i], z_ref[2, i] = zc0, zc1, zc2  # safety._axis
-            n_ref[0, i], n_ref[1, i] = m1n, m2n
-        flagged = not (zc0 * z_ref[0, i] + zc1 * z_ref[1, i] + zc2 * z_ref[2, i] > cos_limit[i] + 1e-12)
-        for j in range(7):
-            q_next[j, i] = q_cmd[j, i] + qd[j, i] * dti
-            speed = abs(qd[j, i])
-            flagged = flagged or not (speed <= max_joint_speed[i])
-            flagged = flagged or (not position_mode[i] and speed > cap[j, i] + 1e-12)
-        for jj in range(_LIMITED.shape[0]):
-            flagged = flagged or abs(q_next[_LIMITED[jj], i]) > _LIMIT_HI[jj] - PLAN_MARGIN_RAD
-        if flagged:
-            event[i] = EV_CHECK
+            for w in range(W):
+                buf[(MM + c) * W + w], buf[(GP + c) * W + w] = m[c, base + w], grasp_point[c, base + w]
+            for col in range(4):
+                for w in range(W):
+                    buf[(RV + 4 * c + col) * W + w] = r[c, col, base + w]
+        for c in range(6):
+            for w in range(W):
+                buf[(BIAS + c) * W + w], buf[(NOISE + c) * W + w] = bias[c, base + w], noise[c, base + w]
+                buf[(LIM + c) * W + w] = limit[c, base + w]
+        for w in range(W):
+            i = base + w
+            buf[DT * W + w], buf[POS * W + w], buf[TOOL * W + w] = dt[i], position_mode[i], tool[i]
+            buf[STIFF * W + w] = stiffness[i]
+            buf[KN * W + w], buf[RG * W + w], buf[RVR * W + w], buf[CAPT * W + w] = k_n[i], r_g[i], r_v[i], capture[i]
+            buf[MAXT * W + w], buf[RL * W + w], buf[B0 * W + w] = max_torque[i], rate_limited[i], beta0[i]
+            buf[RR * W + w], buf[MR * W + w], buf[SPIN * W + w] = rate_ref[i], max_rate[i], spin[i]
+        if live == 0:
             continue
-        if _commit(i, s, t_s, sc, st, prm, trace, slots):
-            event[i] = EV_FINISHED
+        _sense_lanes(buf, s == 0)
+        correcting = 0
+        for w in range(W):  # the sense half's ends: trips, the state, the grasp's end, the stop filter and β
+            i = lane[w]
+            if i < 0:
+                continue
+            t_s = ((first_tick[i] + s) * period_ns[i]) * 1e-9
+            for j in range(7):
+                q_t[j, i] = buf[(QT + j) * W + w]
+            for c in range(6):
+                v[c, i] = buf[(VS + c) * W + w]
+            for c in range(3):
+                grasp_point[c, i] = buf[(GP + c) * W + w]
+            q_bad[i] = buf[FIN * W + w] == 0.0
+            if buf[BAD * W + w] != 0.0 or q_bad[i]:
+                event[i] = EV_TRIP
+                lane[w] = -1
+                continue
+            for j in range(7):
+                d[j, i] = buf[(DN + j) * W + w]
+            for c in range(3):
+                m[c, i] = buf[(MN + c) * W + w]
+            if not in_correct[i]:
+                # the grasp ends after the tick at which its time is up; the correction starts on the next tick
+                if in_grasp[i] and t_s >= t_end_grasp[i]:
+                    in_grasp[i], in_correct[i] = False, True
+                lane[w] = -1
+                continue
+            correcting += 1
+            first[i] = t_start[i] != t_start[i]
+            if first[i]:
+                t_start[i] = t_s
+            t_c[i] = t_s - t_start[i]
+            tx[i], ty[i] = v[3, i], v[4, i]
+            fx = fy = 0.0
+            for ch in range(2):  # `LowPassBatch`: direct form II transposed; the first sample starts it at steady state
+                xf = tx[i] if ch == 0 else ty[i]
+                if not primed[i]:  # `_prime`
+                    xp = xf
+                    for k in range(sos.shape[0]):
+                        b0, b1, b2, a1, a2 = sos[k, 0, i], sos[k, 1, i], sos[k, 2, i], sos[k, 4, i], sos[k, 5, i]
+                        yp = ((b0 + b1 + b2) / (1.0 + a1 + a2)) * xp
+                        z1p = b2 * xp - a2 * yp
+                        lp_state[k, 1, ch, i] = z1p
+                        lp_state[k, 0, ch, i] = b1 * xp - a1 * yp + z1p
+                        xp = yp
+                for k in range(sos.shape[0]):
+                    b0, b1, b2, a1, a2 = sos[k, 0, i], sos[k, 1, i], sos[k, 2, i], sos[k, 4, i], sos[k, 5, i]
+                    z0, z1 = lp_state[k, 0, ch, i], lp_state[k, 1, ch, i]
+                    y = b0 * xf + z0
+                    lp_state[k, 0, ch, i] = b1 * xf - a1 * y + z1
+                    lp_state[k, 1, ch, i] = b2 * xf - a2 * y
+                    xf = y
+                if ch == 0:
+                    fx = xf
+                else:
+                    fy = xf
+            primed[i] = True
+            radius[i] = math.hypot(fx, fy)
+            tau_xy[i] = math.hypot(tx[i], ty[i])
+            bt = beta0[i]  # AdmittanceBatch.beta
+            if rate_limited[i]:
+                tau_ref[i] = _nmax(tau_ref[i], radius[i])
+                scale = _nmax(radius[i], tau_xy[i])
+                grown = _nmin(beta_max[i], beta0[i] * _nmax(1.0, tau_ref[i] / scale))
+                bt = beta_max[i] if scale <= 0.0 else grown
+            if tau_xy[i] * bt > max_rate[i]:
+                bt = max_rate[i] / tau_xy[i]
+            buf[BT * W + w] = bt
+        if correcting == 0:
+            continue
+        _correct_lanes(buf)
+        for w in range(W):  # the correction's ends: the tool's facing, the solve's guard, the checks, the commit
+            i = lane[w]
+            if i < 0:
+                continue
+            za2 = buf[(ZA + 2) * W + w]
+            if not za2 > 1e-9:  # the tool axis does not face the valve: `haptic_step` raises
+                gv22[i] = za2
+                event[i] = EV_NOT_FACING
+                continue
+            n1[i], n2[i], rpb[i], beta[i] = buf[N1 * W + w], buf[N2 * W + w], buf[RP * W + w], buf[BT * W + w]
+            if rate_limited[i]:
+                rate_ref[i] = buf[RR * W + w]
+            if buf[OK * W + w] != 0.0:
+                for j in range(6):
+                    qd[j, i] = buf[(X + j) * W + w]
+            else:  # near a singularity (rare): `kin.dls_solve`'s damped route
+                for row in range(6):
+                    b[row] = buf[(B + row) * W + w]
+                    for col in range(6):
+                        a[row, col] = buf[(A + 6 * row + col) * W + w]
+                _dls_solve(a, b, x, ata, aug)
+                for j in range(6):
+                    qd[j, i] = x[j]
+            qd[6, i] = -spin[i]
+            m1n, m2n = buf[N1 * W + w], buf[N2 * W + w]
+            v_lyap[i] = 0.5 * (m1n * m1n + m2n * m2n)
+            v_dot[i] = m1n * buf[ND1 * W + w] + m2n * buf[ND2 * W + w]
+            theta[i] = _spin_angle(buf[XA * W + w], buf[(XA + 1) * W + w], buf[(XA + 2) * W + w], buf[ZA * W + w],
+                                   buf[(ZA + 1) * W + w], za2)[0]  # fmt: skip
+            # the checks' cheap tests (engine: check_correction, check_command, check_position, the velocity
+            # cap): they let every safe command through; Python's scalar checks decide the rest
+            zc0, zc1, zc2 = buf[ZC * W + w], buf[(ZC + 1) * W + w], buf[(ZC + 2) * W + w]
+            if first[i]:
+                z_ref[0, i], z_ref[1, i], z_ref[2, i] = zc0, zc1, zc2  # safety._axis
+                n_ref[0, i], n_ref[1, i] = m1n, m2n
+            flagged = not (zc0 * z_ref[0, i] + zc1 * z_ref[1, i] + zc2 * z_ref[2, i] > cos_limit[i] + 1e-12)
+            dti = dt[i]
+            for j in range(7):
+                q_next[j, i] = q_cmd[j, i] + qd[j, i] * dti
+                speed = abs(qd[j, i])
+                flagged = flagged or not (speed <= max_joint_speed[i])
+                flagged = flagged or (not position_mode[i] and speed > cap[j, i] + 1e-12)
+            for jj in range(_LIMITED.shape[0]):
+                flagged = flagged or abs(q_next[_LIMITED[jj], i]) > _LIMIT_HI[jj] - PLAN_MARGIN_RAD
+            if flagged:
+                event[i] = EV_CHECK
+                continue
+            event[i] = EV_COMMIT
 
 
 def grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record):
@@ -474,43 +774,52 @@ def grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record):
     steps = grasp_steps + correct_steps
     t_end_grasp = ((first_tick * prm.period_ns) * 1e-9) + GRIPPER_SETTLE_S
 
-    def c(x, dtype=float):
-        return np.ascontiguousarray(x, dtype=dtype)
+    npad = -(-n // W) * W  # whole blocks of lanes: the pads are conditions that are never alive
 
-    alive = ~ends.done
-    in_grasp, in_correct = alive.copy(), np.zeros(n, dtype=bool)
-    t_start = np.full(n, np.nan)
-    q_t, q_cmd, qd_cmd = c(q_t).copy(), c(q_cmd).copy(), c(qd_cmd).copy()
-    d, m, grasp_point = np.zeros((7, n)), np.zeros((3, n)), np.zeros((3, n))
+    def c(x, dtype=float):
+        """x (…, n) as a contiguous array (…, npad), its last condition repeated in the pads."""
+        x = np.asarray(x, dtype=dtype)
+        return np.ascontiguousarray(np.concatenate([x, np.repeat(x[..., -1:], npad - n, axis=-1)], axis=-1))
+
+    alive = np.zeros(npad, dtype=bool)
+    alive[:n] = ~ends.done
+    in_grasp, in_correct = alive.copy(), np.zeros(npad, dtype=bool)
+    t_start = np.full(npad, np.nan)
+    q_t, q_cmd, qd_cmd = c(q_t), c(q_cmd), c(qd_cmd)
+    d, m, grasp_point = np.zeros((7, npad)), np.zeros((3, npad)), np.zeros((3, npad))
     arm = (c(prm.dt), c(prm.arm_cap), c(prm.position_mode, bool), c(prm.offsets), c(np.broadcast_to(prm.tool, (n,))),
            c(prm.stiffness), c(prm.max_joint_speed), c(np.cos(np.radians(prm.max_correction_deg))))  # fmt: skip
     ct = prm.contact
     contact = (c(prm.valve_rows), c(ct["k_n_per_m"]), c(ct["r_g_m"]), c(ct["r_v_m"]), c(ct["capture_radius_m"]))
     sensor = (c(prm.bias), c(prm.limit), c(prm.max_torque))
     lowpass = LowPassBatch(STOP_FILTER_CUTOFF_HZ, prm.rate_hz)  # its design; the state is walked here
-    sos, lp_state, primed = c(lowpass._sos), np.zeros_like(lowpass._state), np.zeros(n, dtype=bool)
+    sos, primed = c(lowpass._sos), np.zeros(npad, dtype=bool)
+    lp_state = np.zeros((*lowpass._state.shape[:-1], npad))
     adm = (c(prm.rate_limited, bool), c(prm.beta), c(prm.beta_max), c(prm.max_rate))
-    adm_state = (np.zeros(n), np.zeros(n))
-    z_ref, n_ref = np.zeros((3, n)), np.zeros((2, n))
+    adm_state = (np.zeros(npad), np.zeros(npad))
+    z_ref, n_ref = np.zeros((3, npad)), np.zeros((2, npad))
     # this tick's values (qd, q_next, n1, n2, τx, τy, β, ‖τ × z_G‖, filtered radius, ‖τ_xy‖, V, V̇, θ, t_c, first)
-    sc = (np.zeros((7, n)), np.zeros((7, n)), *(np.zeros(n) for _ in range(12)), np.zeros(n, dtype=bool))
-    peak_tau, peak_rate = np.full(n, -np.inf), np.full(n, -np.inf)
-    first_logged, last_logged = np.full(n, -1, dtype=np.int64), np.full(n, -1, dtype=np.int64)
-    st = (q_cmd, qd_cmd, np.full(n, np.nan), peak_tau, peak_rate, first_logged, last_logged, np.full(n, np.nan))
+    sc = (np.zeros((7, npad)), np.zeros((7, npad)), *(np.zeros(npad) for _ in range(12)), np.zeros(npad, dtype=bool))
+    peak_tau, peak_rate = np.full(npad, -np.inf), np.full(npad, -np.inf)
+    first_logged, last_logged = np.full(npad, -1, dtype=np.int64), np.full(npad, -1, dtype=np.int64)
+    st = (q_cmd, qd_cmd, np.full(npad, np.nan), peak_tau, peak_rate, first_logged, last_logged, np.full(npad, np.nan))
     prm_t = (c(prm.dt), c(prm.duration_s), c(prm.stop_radius), c(prm.stop_hold), c(prm.stop_min))
     fields = (*TRACE_FIELDS, "n_norm") if record else ("theta_rad", "tau_radius_filtered_nm", "n_norm")
     slots = np.array([fields.index(f) if f in fields else -1 for f in TRACE_ORDER], dtype=np.int64)
-    trace = np.full((len(fields), steps, n), np.nan)
-    v, q_bad, gv22, event = np.zeros((6, n)), np.zeros(n, dtype=bool), np.zeros(n), np.zeros(n, dtype=np.int64)
+    trace = np.full((len(fields), steps, npad), np.nan)
+    v, q_bad, gv22 = np.zeros((6, npad)), np.zeros(npad, dtype=bool), np.zeros(npad)
+    event = np.zeros(npad, dtype=np.int64)
     qd, q_next, n1, n2 = sc[0], sc[1], sc[2], sc[3]
-    spin = c(prm.spin)
+    spin, ticks, periods, t_end = c(prm.spin), c(first_tick, np.int64), c(prm.period_ns, np.int64), c(t_end_grasp)
+    noise_s = np.zeros((6, npad))
     monitors: dict[int, SafetyMonitor] = {}
     blocks = NoiseBlocks(noise, n)
     for s in range(steps):
         if not alive.any():
             break
-        args = (s, alive, event, first_tick, prm.period_ns, t_end_grasp, in_grasp, in_correct, t_start,
-                q_t, q_cmd, qd_cmd, d, m, grasp_point, arm, contact, sensor, blocks.at(s),
+        noise_s[:, :n] = blocks.at(s)
+        args = (s, alive, event, ticks, periods, t_end, in_grasp, in_correct, t_start,
+                q_t, q_cmd, qd_cmd, d, m, grasp_point, arm, contact, sensor, noise_s,
                 sos, lp_state, primed, adm, adm_state, spin, z_ref, n_ref, sc, st, prm_t, trace, slots, v, q_bad,
                 gv22)  # fmt: skip
         _tick(False, *args)
@@ -543,6 +852,6 @@ def grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record):
             _tick(True, *args)
             for i in np.flatnonzero(event == EV_FINISHED).tolist():
                 ends.end(i, "finished", "")
-        alive = ~ends.done
-    return _rows(prm, ends, {f: trace[k] for k, f in enumerate(fields)}, fields, first_logged, last_logged,
-                 first_tick, peak_tau, peak_rate, record)  # fmt: skip
+        alive[:n] = ~ends.done
+    return _rows(prm, ends, {f: trace[k, :, :n] for k, f in enumerate(fields)}, fields, first_logged[:n],
+                 last_logged[:n], first_tick, peak_tau[:n], peak_rate[:n], record)  # fmt: skip
