@@ -193,7 +193,7 @@ def test_the_batched_noise_is_each_sensors_own_stream() -> None:
     got = [[batch.rows(i, 5 + i)] for i in range(len(seeds))]  # the moves' draws: a different count each
     for n in (256, 3, 256):
         block = batch.block(n, np.arange(len(seeds)))
-        assert block.shape == (n, 6, len(seeds)) and block.flags.c_contiguous
+        assert block.shape == (n, 6, len(seeds))
         for i in range(len(seeds)):
             got[i].append(block[:, :, i])
     for i, seed in enumerate(seeds):

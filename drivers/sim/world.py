@@ -366,11 +366,15 @@ class SensorNoiseBatch:
         return self._rngs[i].normal(0.0, 1.0, (n, 6)) * self._sigma[i]
 
     def block(self, n: int, columns: np.ndarray) -> np.ndarray:
-        """The next n rows of the conditions `columns`, as (n, 6, len(columns))."""
-        out = np.empty((n, 6, len(columns)))
-        for j, i in enumerate(columns.tolist()):
-            out[:, :, j] = self.rows(i, n)
-        return out
+        """The next n rows of the conditions `columns`, as (n, 6, len(columns)): a view of (len(columns), n, 6),
+        where each condition's draws land in place, contiguous (written across the conditions, they cost ~70 %
+        more). standard_normal's draws are normal(0, 1)'s, the same numbers."""
+        cols = columns.tolist()
+        out = np.empty((len(cols), n, 6))
+        for j, i in enumerate(cols):
+            self._rngs[i].standard_normal(out=out[j])
+        out *= self._sigma[cols][:, None, :]
+        return out.transpose(1, 2, 0)
 
 
 def sensor_sample_batch(clean: np.ndarray, bias: np.ndarray, noise: np.ndarray, limit: np.ndarray):
