@@ -48,8 +48,9 @@ TRACE_ORDER = ("t_s", "theta_rad", "n1", "n2", "tau_x_nm", "tau_y_nm", "beta", "
                "tau_radius_filtered_nm", "correction_rate_rad_s", "n_norm")  # fmt: skip
 
 _jit = njit(cache=True, error_model="numpy")  # numpy's float semantics: x/0 is ±inf or NaN, not an exception
-# The helpers are inlined into `_tick`: up to ~10 % faster ticks (the best of four alternated runs; the medians
-# were equal), for 29 s of first compile instead of 20
+# The scalar helpers are inlined where they are called (numba's IR): a call in a lanes loop keeps it from
+# vectorizing. The lanes' stages are compiled apart and called once a block: the same speed (four alternated
+# runs of 300 conditions each way, medians 4.07 and 4.06 s of CPU) for half the first compile (40 s, not 79)
 _inline = njit(cache=True, error_model="numpy", inline="always")
 
 
@@ -213,7 +214,7 @@ def _sincos(x):
     return (s, c) if quad == quad else (nan, nan)
 
 
-@_inline
+@_jit
 def _chain_lanes(buf, tool_row):
     """`_chain` for the W lanes' angles buf[QA:QA+7]: axes → AX, origins → OR, the flange frame → FR, and the
     tool point (with buf[tool_row]) → FR + 9."""
@@ -273,7 +274,7 @@ def _read(y, lim, max_torque, torque):
     return vc, abs(y) >= lim, torque & ((vc - vc != 0.0) | (abs(vc) > max_torque))  # vc − vc ≠ 0: not finite
 
 
-@_inline
+@_jit
 def _sense_lanes(buf, first_grasp):
     """The sense half of a tick for the W lanes (the scalar tick's, from `advance_batch` to the sensor's
     trips): q_t moves, the true chain, the deflection, the contact (eqs. 4–13) and the reading."""
@@ -385,7 +386,7 @@ def _cholesky6(g00, g01, g02, g03, g04, g05, g11, g12, g13, g14, g15, g22, g23, 
     return (u00, u01, u02, u03, u04, u05, u11, u12, u13, u14, u15, u22, u23, u24, u25, u33, u34, u35, u44, u45, u55)
 
 
-@_inline
+@_jit
 def _solve_lanes(buf):
     """eq. 20's plain solve for the W lanes: a x = b through aᵀa x = aᵀb by Cholesky (where this solve is taken
     a's condition number is below σ_max/σ₀, so squaring it costs a few of 16 digits), and OK where aᵀa − σ₀²I is
@@ -460,7 +461,7 @@ def _solve_lanes(buf):
 
 
 
-@_inline
+@_jit
 def _correct_lanes(buf):
     """The geometry, β's rate limit, the law (eqs. 14–18) and eq. 20's matrices and plain solve for the W lanes,
     at the angles buf[QA:QA+7] (the measured joints q_t + d_new). OK: σ_min(a) > σ₀ (else the scalar loop takes
