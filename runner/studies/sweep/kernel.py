@@ -179,12 +179,12 @@ DT, POS, TOOL, STIFF, KN, RG, RVR, CAPT, MAXT = 78, 79, 80, 81, 82, 83, 84, 85, 
 # the sense stage: joint angles, a chain's axes and origins (21 each) and running frame (x, y, z, p: 12)
 QA, AX, OR, FR = 87, 94, 115, 136
 DN, FIN, VS, SAT, BAD, MN = 148, 155, 156, 162, 163, 164  # d_new (7), finite, the reading (6), flags, −R_V τ (3)
-# the correction stage
-BT, RL, B0, RR, MR, SPIN = 167, 168, 169, 170, 171, 174
-XA, ZA, N1, N2, ZC, RP = 175, 178, 181, 182, 183, 186  # T_G^V's x and z columns (3 each), n, z_G (3), ‖τ × z_G‖
-OM, A, B, ATA, LL, OK, Y, X = 187, 190, 226, 232, 268, 304, 305, 311  # Ω (3), a (6 × 6), b, aᵀa, its factor
-ND1, ND2 = 317, 318
-ROWS = 319
+# the correction stage: β, its policy's numbers, the spin; T_G^V's x and z columns (3 each), n, z_G (3),
+# ‖τ × z_G‖; eq. 20's a (6 × 6, row by row), b (6), its route (OK) and x (6); ṅ
+BT, RL, B0, RR, MR, SPIN = 167, 168, 169, 170, 171, 172
+XA, ZA, N1, N2, ZC, RP = 173, 176, 179, 180, 181, 184
+A, B, OK, X, ND1, ND2 = 185, 221, 227, 228, 234, 235
+ROWS = 236
 
 # sin and cos for the lanes: fdlibm's kernels (k_sin.c, k_cos.c; minimax on |r| ≤ π/4) after a three-part
 # Cody–Waite reduction by π/2 (e_rem_pio2.c's pio2_1..3, 33 bits each: k·pio2_i is exact for |k| < 2²⁰).
