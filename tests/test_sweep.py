@@ -218,11 +218,12 @@ def test_the_compiled_ticks_agree_with_the_numpy_ticks(agreement) -> None:
 
 @pytest.mark.parametrize("sigma_min", [0.005, 0.039, 0.04, 0.0401, 0.2])
 def test_the_compiled_solve_is_dls_solve_near_and_far_from_a_singularity(sigma_min) -> None:
-    """eq. 20's guarded solve in the kernel against `kin.dls_solve`, on matrices whose smallest singular value
-    is below, at and above σ₀ = 0.04 (the damped SVD route, the boundary, the plain solve)."""
+    """The kernel's fallback for the lanes that fail the σ₀ test, the damped SVD route, against `kin.dls_solve`
+    on matrices whose smallest singular value is below, at and above σ₀ = 0.04 (damped, the boundary, and the
+    plain solve it equals where λ = 0)."""
     pytest.importorskip("numba", reason="the fast extra (numba) is not installed")
     from drivers import kinematics as kin
-    from runner.studies.sweep.kernel import _dls_solve
+    from runner.studies.sweep.kernel import _dls_svd
 
     rng = np.random.default_rng(int(sigma_min * 1e4))
     for _ in range(20):
@@ -231,7 +232,7 @@ def test_the_compiled_solve_is_dls_solve_near_and_far_from_a_singularity(sigma_m
         a = np.ascontiguousarray(u @ np.diag([1.5, 1.0, 0.7, 0.4, 0.2, sigma_min]) @ v.T)
         b = rng.normal(size=6)
         x = np.empty(6)
-        _dls_solve(a, b, x, np.empty((6, 6)), np.empty((6, 7)))
+        _dls_svd(a, b, x)
         expected = kin.dls_solve(np.asfortranarray(a), b.copy())
         assert np.allclose(x, expected, rtol=1e-9, atol=1e-12), (sigma_min, x, expected)
 
@@ -285,7 +286,7 @@ def test_the_lanes_sin_and_cos_are_libm_s_to_an_ulp() -> None:
 def test_the_lanes_solve_is_dls_solve_where_it_takes_the_plain_route() -> None:
     """eq. 20's solve for 8 lanes at once (aᵀa by Cholesky) against `kin.dls_solve`: its test of σ_min(a) > σ₀
     as `kin._well_conditioned_batch` decides it, and the same x where it holds, on matrices with σ_min from
-    0.005 to 0.5 (the lanes that fail go to `_dls_solve`, tested above)."""
+    0.005 to 0.5 (the lanes that fail go to `_dls_svd`, tested above)."""
     pytest.importorskip("numba", reason="the fast extra (numba) is not installed")
     from numba import njit
 

@@ -70,78 +70,27 @@ def _nmin(a, b):
 
 
 @_inline
-def _spin_angle(x0, x1, x2, z0, z1, z2):
-    """`valve.spin_angle_batch` with its frame (`_frame_batch`, eqs. 1–2) for one pose: (θ, x_G, y_G)."""
+def _valve_frame(z0, z1, z2):
+    """`valve._frame_batch` (eqs. 1–2) for one tool axis z in {V}: the valve frame's x_G and y_G."""
     n1, n2 = z0 / z2, z1 / z2
     s = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
     r1 = math.sqrt(n2 * n2 + 1.0)
     r1s = r1 * s
-    xg0, xg1, xg2, yg0, yg1, yg2 = (1.0 + n2 * n2) / r1s, -n1 * n2 / r1s, -n1 / r1s, 0.0, 1.0 / r1, -n2 / r1
-    theta = math.atan2(x0 * yg0 + x1 * yg1 + x2 * yg2, x0 * xg0 + x1 * xg1 + x2 * xg2)
-    return theta, xg0, xg1, xg2, yg0, yg1, yg2
+    return (1.0 + n2 * n2) / r1s, -n1 * n2 / r1s, -n1 / r1s, 0.0, 1.0 / r1, -n2 / r1
 
 
 @_inline
-def _positive_definite(m, shift):
-    """m − shift·I positive definite (Cholesky's pivots all > 0), for m = aᵀa (6 × 6, its upper triangle;
-    overwritten): `kin._well_conditioned_batch`'s test."""
-    for k in range(6):
-        m[k, k] -= shift
-    for k in range(6):
-        dk = m[k, k]
-        if not dk > 0.0:
-            return False
-        for a in range(k + 1, 6):
-            col = m[k, a] / dk  # m symmetric: m[a, k] = m[k, a]
-            for b in range(a, 6):
-                m[a, b] -= col * m[k, b]
-    return True
+def _spin_angle(x0, x1, x2, z0, z1, z2):
+    """`valve.spin_angle_batch` for one pose (its x and z axes in {V}): θ."""
+    xg0, xg1, xg2, yg0, yg1, yg2 = _valve_frame(z0, z1, z2)
+    return math.atan2(x0 * yg0 + x1 * yg1 + x2 * yg2, x0 * xg0 + x1 * xg1 + x2 * xg2)
 
 
 @_inline
-def _solve6(a, b, x, aug):
-    """x with a·x = b (6 × 6): Gaussian elimination with partial pivoting, as `kin._solve_batch`; aug (6, 7) is
-    scratch."""
-    for row in range(6):
-        for col in range(6):
-            aug[row, col] = a[row, col]
-        aug[row, 6] = b[row]
-    for k in range(6):
-        piv, best = k, abs(aug[k, k])
-        for row in range(k + 1, 6):  # the first largest, as argmax
-            if abs(aug[row, k]) > best:
-                piv, best = row, abs(aug[row, k])
-        if piv != k:
-            for col in range(7):
-                aug[k, col], aug[piv, col] = aug[piv, col], aug[k, col]
-        for row in range(k + 1, 6):
-            f = aug[row, k] / aug[k, k]
-            for col in range(k, 7):
-                aug[row, col] -= f * aug[k, col]
-    for k in range(5, -1, -1):
-        acc = aug[k, 6]
-        if k < 5:
-            s = aug[k, k + 1] * x[k + 1]
-            for j in range(k + 2, 6):
-                s = s + aug[k, j] * x[j]
-            acc = acc - s
-        x[k] = acc / aug[k, k]
-
-
-@_inline
-def _dls_solve(a, b, x, ata, aug):
-    """`kin.dls_solve`: the plain solve where σ_min(a) > σ₀ (the Cholesky test), else the damped SVD route.
-    ata (6, 6) and aug (6, 7) are scratch."""
-    for j in range(6):  # aᵀa's upper triangle, each entry summed over the rows in order
-        for k in range(j, 6):
-            acc = a[0, j] * a[0, k]
-            for row in range(1, 6):
-                acc = acc + a[row, j] * a[row, k]
-            ata[j, k] = acc
-    if _positive_definite(ata, _SIGMA0 * _SIGMA0):
-        _solve6(a, b, x, aug)
-        return
-    u, sv, vt = np.linalg.svd(a)  # near a singularity (rare): `_dls_svd`
+def _dls_svd(a, b, x):
+    """`kin._dls_svd`: x = V (Σ² + λ²)⁻¹ Σ Uᵀ b, with λ² = (1 − (σ_min/σ₀)²)·λ_max² below σ₀ and 0 above (there,
+    the plain solve to rounding). The lanes whose σ₀ test fails come here (rare: near a singularity)."""
+    u, sv, vt = np.linalg.svd(a)
     smin = sv[5]
     lam2 = 0.0 if smin >= _SIGMA0 else (1.0 - (smin / _SIGMA0) ** 2) * _LAMBDA_MAX**2
     ub = np.empty(6)
@@ -178,13 +127,13 @@ BIAS, NOISE, LIM = 60, 66, 72  # (6 each)
 DT, POS, TOOL, STIFF, KN, RG, RVR, CAPT, MAXT = 78, 79, 80, 81, 82, 83, 84, 85, 86
 # the sense stage: joint angles, a chain's axes and origins (21 each) and running frame (x, y, z, p: 12)
 QA, AX, OR, FR = 87, 94, 115, 136
-DN, FIN, VS, SAT, BAD, MN = 148, 155, 156, 162, 163, 164  # d_new (7), finite, the reading (6), flags, −R_V τ (3)
+DN, FIN, VS, BAD, MN = 148, 155, 156, 162, 163  # d_new (7), finite, the reading (6), a trip, −R_V τ (3)
 # the correction stage: β, its policy's numbers, the spin; T_G^V's x and z columns (3 each), n, z_G (3),
 # ‖τ × z_G‖; eq. 20's a (6 × 6, row by row), b (6), its route (OK) and x (6); ṅ
-BT, RL, B0, RR, MR, SPIN = 167, 168, 169, 170, 171, 172
-XA, ZA, N1, N2, ZC, RP = 173, 176, 179, 180, 181, 184
-A, B, OK, X, ND1, ND2 = 185, 221, 227, 228, 234, 235
-ROWS = 236
+BT, RL, B0, RR, MR, SPIN = 166, 167, 168, 169, 170, 171
+XA, ZA, N1, N2, ZC, RP = 172, 175, 178, 179, 180, 183
+A, B, OK, X, ND1, ND2 = 184, 220, 226, 227, 233, 234
+ROWS = 235
 
 # sin and cos for the lanes: fdlibm's kernels (k_sin.c, k_cos.c; minimax on |r| ≤ π/4) after a three-part
 # Cody–Waite reduction by π/2 (e_rem_pio2.c's pio2_1..3, 33 bits each: k·pio2_i is exact for |k| < 2²⁰).
@@ -215,9 +164,9 @@ def _sincos(x):
 
 
 @_jit
-def _chain_lanes(buf, tool_row):
-    """`_chain` for the W lanes' angles buf[QA:QA+7]: axes → AX, origins → OR, the flange frame → FR, and the
-    tool point (with buf[tool_row]) → FR + 9."""
+def _chain_lanes(buf):
+    """`kin.chain_batch` for the W lanes' angles buf[QA:QA+7]: axes → AX, origins → OR, the tool frame's axes → FR
+    and its point (the tool length buf[TOOL] along z) → FR + 9."""
     for w in range(W):
         buf[FR * W + w], buf[(FR + 1) * W + w], buf[(FR + 2) * W + w] = 1.0, 0.0, 0.0  # base → 0: Rx(π)
         buf[(FR + 3) * W + w], buf[(FR + 4) * W + w], buf[(FR + 5) * W + w] = 0.0, -1.0, 0.0
@@ -246,7 +195,7 @@ def _chain_lanes(buf, tool_row):
             buf[(FR + 7) * W + w] = -z1 if last else u1
             buf[(FR + 8) * W + w] = -z2 if last else u2
     for w in range(W):
-        t = buf[(tool_row) * W + w]
+        t = buf[TOOL * W + w]
         buf[(FR + 9) * W + w] += t * buf[(FR + 6) * W + w]
         buf[(FR + 10) * W + w] += t * buf[(FR + 7) * W + w]
         buf[(FR + 11) * W + w] += t * buf[(FR + 8) * W + w]
@@ -276,8 +225,8 @@ def _read(y, lim, max_torque, torque):
 
 @_jit
 def _sense_lanes(buf, first_grasp):
-    """The sense half of a tick for the W lanes (the scalar tick's, from `advance_batch` to the sensor's
-    trips): q_t moves, the true chain, the deflection, the contact (eqs. 4–13) and the reading."""
+    """The sense half of a tick for the W lanes (the numpy tick's, from `advance_batch` to the sensor's trips):
+    q_t moves, the true chain, the deflection, the contact (eqs. 4–13) and the reading."""
     for j in range(7):  # the arm advances toward its goal; the true joints (with the offsets) deflect
         for w in range(W):
             qt, dti = buf[(QT + j) * W + w], buf[DT * W + w]
@@ -287,7 +236,7 @@ def _sense_lanes(buf, first_grasp):
             qt = moved if buf[POS * W + w] != 0.0 else qt + buf[(QDC + j) * W + w] * dti
             buf[(QT + j) * W + w] = qt
             buf[(QA + j) * W + w] = (qt + buf[(OFF + j) * W + w]) + buf[(DD + j) * W + w]
-    _chain_lanes(buf, TOOL)
+    _chain_lanes(buf)
     for w in range(W):
         buf[FIN * W + w] = 1.0
     for j in range(7):  # Jᵀw / K for a pure torque; rigid arms (K = 0) do not deflect
@@ -315,11 +264,7 @@ def _sense_lanes(buf, first_grasp):
         buf[GP * W + w], buf[(GP + 1) * W + w], buf[(GP + 2) * W + w] = g0, g1, g2
         px, py, pz = pv0 - g0, pv1 - g1, pv2 - g2
         # the valve frame (eqs. 1–2) and the spin angle θ, as cos θ and sin θ
-        n1, n2 = gz0 / gz2, gz1 / gz2
-        sq = math.sqrt(n1 * n1 + n2 * n2 + 1.0)
-        r1 = math.sqrt(n2 * n2 + 1.0)
-        r1s = r1 * sq
-        xg0, xg1, xg2, yg0, yg1, yg2 = (1.0 + n2 * n2) / r1s, -n1 * n2 / r1s, -n1 / r1s, 0.0, 1.0 / r1, -n2 / r1
+        xg0, xg1, xg2, yg0, yg1, yg2 = _valve_frame(gz0, gz1, gz2)
         ct, st_ = _unit_angle(gx0 * yg0 + gx1 * yg1 + gx2 * yg2, gx0 * xg0 + gx1 * xg1 + gx2 * xg2)
         k, rg = buf[KN * W + w], buf[RG * W + w]
         a0, a1, a2 = rg * (ct * xg0 + st_ * yg0), rg * (ct * xg1 + st_ * yg1), rg * (ct * xg2 + st_ * yg2)
@@ -350,7 +295,6 @@ def _sense_lanes(buf, first_grasp):
         buf[(VS + 5) * W + w], s5, b5 = _read(y5, buf[(LIM + 5) * W + w], mt, True)
         sat = s0 | s1 | s2 | s3 | s4 | s5
         bad = b3 | b4 | b5  # the torques'
-        buf[SAT * W + w] = 1.0 if sat else 0.0
         buf[BAD * W + w] = 1.0 if (bad | sat) else 0.0
         for c in range(3):  # the torque −R_V τ the arm takes
             buf[(MN + c) * W + w] = buf[(RV + 4 * c) * W + w] * -clean3 + buf[(RV + 4 * c + 1) * W + w] * -clean4 \
@@ -469,7 +413,7 @@ def _correct_lanes(buf):
     for j in range(7):  # the measured joints q_t + d_new
         for w in range(W):
             buf[(QA + j) * W + w] = buf[(QT + j) * W + w] + buf[(DN + j) * W + w]
-    _chain_lanes(buf, TOOL)
+    _chain_lanes(buf)
     for w in range(W):
         r00, r01, r02 = buf[RV * W + w], buf[(RV + 1) * W + w], buf[(RV + 2) * W + w]  # R_V's rows
         r10, r11, r12 = buf[(RV + 4) * W + w], buf[(RV + 5) * W + w], buf[(RV + 6) * W + w]
@@ -602,8 +546,6 @@ def _lanes_tick(s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, i
     a = np.empty((6, 6))
     b = np.empty(6)
     x = np.empty(6)
-    ata = np.empty((6, 6))
-    aug = np.empty((6, 7))
     for base in range(0, n, W):  # n: a whole number of blocks (grasp_and_correct pads)
         live = 0
         for w in range(W):  # the live conditions' lanes (the others compute on their numbers too, unused)
@@ -613,8 +555,8 @@ def _lanes_tick(s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, i
             live += 1 if alive[i] else 0
         if live == 0:
             continue
-        # gather: each row a contiguous copy of W conditions (the arrays are padded to whole blocks), which
-        # vectorizes; a lane at a time, the stages' vector loads would each wait on W scalar stores
+        # gather: each row a copy of W consecutive conditions (the arrays are padded to whole blocks), the dead
+        # lanes' numbers too
         for j in range(7):
             for w in range(W):
                 buf[(QT + j) * W + w], buf[(QC + j) * W + w] = q_t[j, base + w], q_cmd[j, base + w]
@@ -637,8 +579,6 @@ def _lanes_tick(s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, i
             buf[KN * W + w], buf[RG * W + w], buf[RVR * W + w], buf[CAPT * W + w] = k_n[i], r_g[i], r_v[i], capture[i]
             buf[MAXT * W + w], buf[RL * W + w], buf[B0 * W + w] = max_torque[i], rate_limited[i], beta0[i]
             buf[RR * W + w], buf[MR * W + w], buf[SPIN * W + w] = rate_ref[i], max_rate[i], spin[i]
-        if live == 0:
-            continue
         _sense_lanes(buf, s == 0)
         correcting = 0
         for w in range(W):  # the sense half's ends: trips, the state, the grasp's end, the stop filter and β
@@ -731,7 +671,7 @@ def _lanes_tick(s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, i
                     b[row] = buf[(B + row) * W + w]
                     for col in range(6):
                         a[row, col] = buf[(A + 6 * row + col) * W + w]
-                _dls_solve(a, b, x, ata, aug)
+                _dls_svd(a, b, x)
                 for j in range(6):
                     qd[j, i] = x[j]
             qd[6, i] = -spin[i]
@@ -739,7 +679,7 @@ def _lanes_tick(s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, i
             v_lyap[i] = 0.5 * (m1n * m1n + m2n * m2n)
             v_dot[i] = m1n * buf[ND1 * W + w] + m2n * buf[ND2 * W + w]
             theta[i] = _spin_angle(buf[XA * W + w], buf[(XA + 1) * W + w], buf[(XA + 2) * W + w], buf[ZA * W + w],
-                                   buf[(ZA + 1) * W + w], za2)[0]  # fmt: skip
+                                   buf[(ZA + 1) * W + w], za2)  # fmt: skip
             # the checks' cheap tests (engine: check_correction, check_command, check_position, the velocity
             # cap): they let every safe command through; Python's scalar checks decide the rest
             zc0, zc1, zc2 = buf[ZC * W + w], buf[(ZC + 1) * W + w], buf[(ZC + 2) * W + w]
