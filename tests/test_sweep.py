@@ -253,6 +253,45 @@ def test_a_condition_s_numbers_do_not_depend_on_its_lanes(agreement) -> None:
             assert np.array_equal(ta[f], tb[f], equal_nan=True), (f, c.values)
 
 
+def test_the_compiled_moves_are_the_numpy_moves_bit_for_bit(agreement) -> None:
+    """kernel.move_loop (each condition's approach and descend on its own) against engine._move_loop (all in
+    lockstep): the same joints, commands, last ticks, trip ticks and words, on the 24 conditions and on copies
+    made to trip: an arm too slow for its move (a timeout, in the approach and in the descend), a goal past the
+    joint limits, and a plan that failed."""
+    pytest.importorskip("numba", reason="the fast extra (numba) is not installed")
+    import copy
+
+    from drivers import kinematics as kin
+    from runner.studies.sweep.kernel import move_loop
+
+    conds, _, _ = agreement
+    prm = engine._Params([(c.protocol, c.trial) for c in conds])
+    q_pre, q_grasp = engine._plan(prm, engine._Ends(prm.n))
+    slow = copy.copy(prm)
+    slow.arm_cap = prm.arm_cap.copy()
+    q_pre2, q_grasp2 = q_pre.copy(), q_grasp.copy()
+    held = [k for k in range(prm.n) if prm.position_mode[k] and k not in (5, 7)]  # the arm goes at its cap
+    for i, goal in ((held[0], q_pre2), (held[1], q_grasp2)):  # the approach's, then the descend's timeout
+        q_pre2[:, i] = q_grasp2[:, i] = kin.HOME_Q_RAD
+        goal[0, i] += 0.01  # a short move, which the slow arm takes 10 s for
+        slow.arm_cap[:, i] = 0.001
+    q_pre2[1, 5] = 3.0  # joint 2's limit is ±128.9°: the moves' commands head past it
+    seen = set()
+    for p, qp, qg, failed in ((prm, q_pre, q_grasp, ()), (slow, q_pre2, q_grasp2, (7,))):
+        out = []
+        for loop in (engine._move_loop, move_loop):
+            ends = engine._Ends(p.n)
+            for i in failed:
+                ends.end(i, "aborted", "planning: unreachable")
+            out.append((loop(p, ends, qp.copy(), qg.copy()), ends.status, ends.reason))
+        (a, status_a, reason_a), (b, status_b, reason_b) = out
+        for x, y in zip(a, b, strict=True):
+            assert np.array_equal(x, y)
+        assert (status_a, reason_a) == (status_b, reason_b)
+        seen |= {r.split(":")[0].split(" at ")[0] for r in reason_b if r}
+    assert {"approach", "descend", "commanded joint 2", "planning"} <= seen, seen
+
+
 def test_the_lanes_sin_and_cos_are_libm_s_to_an_ulp() -> None:
     """The lanes' sin and cos (fdlibm's kernels after a Cody–Waite reduction by π/2) against numpy's, over the
     angles a joint reaches in a sweep and far beyond (|x| ≤ 1000 rad, 160 turns): within 1 ulp of the larger

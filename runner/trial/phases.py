@@ -22,7 +22,7 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -113,13 +113,18 @@ def sensor_mount(protocol: Protocol) -> SensorMountFrame:
 
 def grasp_pose(protocol: Protocol, trial: Trial, t_valve_in_base: np.ndarray, *, standoff_m: float = 0.0):
     """The tool pose in the base with the trial's initial misalignment, `standoff_m` back along z_G."""
+    return grasp_poses(protocol, trial, t_valve_in_base, (standoff_m,))[0]
+
+
+def grasp_poses(protocol: Protocol, trial: Trial, t_valve_in_base: np.ndarray,
+                standoffs_m: Sequence[float]) -> list[np.ndarray]:  # fmt: skip
+    """`grasp_pose` at each of `standoffs_m` (the gripper's frame worked out once)."""
     from runner.trial.control import gripper_frame
 
     yaw = math.radians(protocol.arm.gripper_yaw_deg)
     c, s = math.cos(yaw), math.sin(yaw)
     r_gv = gripper_frame((trial.case.n1_0, trial.case.n2_0)) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-    t_gv = kin.transform(r_gv, -standoff_m * r_gv[:, 2])
-    return t_valve_in_base @ t_gv
+    return [t_valve_in_base @ kin.transform(r_gv, -standoff * r_gv[:, 2]) for standoff in standoffs_m]
 
 
 def plan_joint_targets(protocol: Protocol, trial: Trial, q_seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,10 +135,9 @@ def plan_joint_targets(protocol: Protocol, trial: Trial, q_seed: np.ndarray) -> 
         aligned = kin.inverse_kinematics(
             t_v @ kin.transform(np.eye(3), [0, 0, -protocol.arm.approach_offset_m]), q_seed, tool
         )
-        q_grasp = kin.inverse_kinematics(grasp_pose(protocol, trial, t_v), aligned, tool)
-        q_pre = kin.inverse_kinematics(
-            grasp_pose(protocol, trial, t_v, standoff_m=protocol.arm.approach_offset_m), q_grasp, tool
-        )
+        grasp, pre = grasp_poses(protocol, trial, t_v, (0.0, protocol.arm.approach_offset_m))
+        q_grasp = kin.inverse_kinematics(grasp, aligned, tool)
+        q_pre = kin.inverse_kinematics(pre, q_grasp, tool)
     except ValueError as exc:
         raise ValueError(f"trial {trial.trial_id} (valve {trial.valve.name}): {exc}") from None
     return q_pre, q_grasp

@@ -54,7 +54,7 @@ from runner.trial.phases import (
     SPEED_MARGIN,
     STOP_FILTER_CUTOFF_HZ,
     checked_joint_targets,
-    grasp_pose,
+    grasp_poses,
     sensor_mount,
     valve_transform,
 )
@@ -232,8 +232,8 @@ def _plan(prm: _Params, ends: _Ends) -> tuple[np.ndarray, np.ndarray]:
     home = np.repeat(kin.HOME_Q_RAD[:, None], prm.n, axis=1)
     each = list(zip(prm.protocols, prm.trials, prm.t_valve.transpose(2, 0, 1), strict=True))
     down = np.stack([t @ kin.transform(np.eye(3), [0, 0, -p.arm.approach_offset_m]) for p, _, t in each], axis=-1)
-    grasp = np.stack([grasp_pose(p, tr, t) for p, tr, t in each], axis=-1)
-    pre = np.stack([grasp_pose(p, tr, t, standoff_m=p.arm.approach_offset_m) for p, tr, t in each], axis=-1)
+    poses = [grasp_poses(p, tr, t, (0.0, p.arm.approach_offset_m)) for p, tr, t in each]
+    grasp, pre = (np.stack([pose[k] for pose in poses], axis=-1) for k in (0, 1))
     aligned, ok1 = kin.inverse_kinematics_batch(down, home, prm.tool)
     q_grasp, ok2 = kin.inverse_kinematics_batch(grasp, aligned, prm.tool)
     q_pre, ok3 = kin.inverse_kinematics_batch(pre, q_grasp, prm.tool)
@@ -265,10 +265,23 @@ def _sensor_trips(v: np.ndarray, saturated: np.ndarray, prm: _Params) -> np.ndar
     return bad | (np.abs(t).max(axis=0) > prm.max_torque)
 
 
-def _moves(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, q_pre, q_grasp):
+def _moves(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, q_pre, q_grasp, kernel: str = "numpy"):
     """Approach and descend (runner.trial.phases._TrialRun.move) for every condition, on the simulated clock,
     with the sensor's checks on its samples (bias and noise alone: the gripper is open). Returns the arm's
-    joints, the commanded joints and the first tick after the moves, per condition."""
+    joints, the commanded joints and the first tick after the moves, per condition. `kernel`: "numba" moves
+    through kernel.move_loop (the same numbers), "numpy" through `_move_loop`."""
+    if kernel == "numba":
+        from .kernel import move_loop
+    else:
+        move_loop = _move_loop
+    q_t, q_cmd, qd_cmd, end_tick, trip_tick = move_loop(prm, ends, q_pre, q_grasp)
+    _move_samples(prm, ends, noise, end_tick, trip_tick)
+    return q_t, q_cmd, qd_cmd, end_tick + 1
+
+
+def _move_loop(prm: _Params, ends: _Ends, q_pre, q_grasp):
+    """The moves' ticks for every condition in lockstep; ends the conditions that trip. Returns the arm's
+    joints, the command and its velocity, and each condition's last move tick and the tick it tripped at."""
     n = prm.n
     q_t = np.repeat(kin.HOME_Q_RAD[:, None], n, axis=1)
     q_cmd = q_t.copy()
@@ -321,10 +334,14 @@ def _moves(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, q_pre, q_grasp):
                 end_tick[i] = g
         phase = np.where(ends.done, 2, phase)
         g += 1
-    # The sensor's samples of the moves (one per tick, ticks 0..end, the gripper open: bias and noise alone);
-    # a trip there comes first (sense runs before a tick's command).
+    return q_t, q_cmd, qd_cmd, end_tick, trip_tick
+
+
+def _move_samples(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, end_tick, trip_tick) -> None:
+    """The sensor's samples of the moves (one per tick, ticks 0..end, the gripper open: bias and noise alone);
+    a trip there comes first (sense runs before a tick's command)."""
     never = np.iinfo(np.int64).max
-    for i in range(n):
+    for i in range(prm.n):
         if ends.done[i] and trip_tick[i] == never:  # the plan failed: nothing ran
             continue
         last = int(min(end_tick[i], trip_tick[i]))
@@ -337,7 +354,6 @@ def _moves(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, q_pre, q_grasp):
             k = int(hits[0])
             ends.done[i] = False  # this trip comes before (or instead of) the one recorded
             ends.end(i, "aborted", _sensor_reason(i, prm, SafetyMonitor(prm.limits(i)), bool(sat[k]), t[k]) or "")
-    return q_t, q_cmd, qd_cmd, end_tick + 1
 
 
 class NoiseBlocks:
@@ -349,9 +365,14 @@ class NoiseBlocks:
 
     def at(self, s: int) -> np.ndarray:
         """Tick s's rows (6, N); s counts up from 0, one tick at a time."""
+        return self.chunk(s)[0][s - self._at]
+
+    def chunk(self, s: int) -> tuple[np.ndarray, int]:
+        """The chunk holding tick s, (ticks, 6, N), and its first tick; s counts up from 0 (a chunk at a time
+        or a tick at a time: the same draws)."""
         if s - self._at >= self._buf.shape[0]:
             self._buf, self._at = self._noise.block(NOISE_CHUNK, self._columns), s
-        return self._buf[s - self._at]
+        return self._buf, self._at
 
 
 def run_batch(items: Sequence[tuple[Protocol, Trial]], *, record: bool = False,
@@ -366,8 +387,9 @@ def run_batch(items: Sequence[tuple[Protocol, Trial]], *, record: bool = False,
     ends = _Ends(n)
     noise = SensorNoiseBatch(prm.seeds, prm.sigma)
     q_pre, q_grasp = _plan(prm, ends)
-    q_t, q_cmd, qd_cmd, first_tick = _moves(prm, ends, noise, q_pre, q_grasp)
-    if (kernel or kernel_name()) == "numba":
+    kernel = kernel or kernel_name()
+    q_t, q_cmd, qd_cmd, first_tick = _moves(prm, ends, noise, q_pre, q_grasp, kernel)
+    if kernel == "numba":
         from .kernel import grasp_and_correct
 
         return grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record)

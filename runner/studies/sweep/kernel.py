@@ -1,7 +1,9 @@
-"""The batch engine's grasp and correction ticks, compiled (numba; the `fast` extra).
+"""The batch engine's moves and its grasp and correction ticks, compiled (numba; the `fast` extra).
 
 `grasp_and_correct` is the twin of engine._grasp_and_correct: the same lockstep loop over ticks and the same
-arithmetic, but each tick is one call of `_tick`. It walks the conditions in blocks of W lanes: the heavy math
+arithmetic, but the ticks run compiled (`_ticks`, a chunk of the sensor noise at a time) until one leaves an
+event for Python, each one call of `_tick`. `move_loop` is the twin of engine._move_loop, the approach and
+descend before them, each condition on its own. A tick walks the conditions in blocks of W lanes: the heavy math
 of a tick (both 7-joint chains, the contact of eqs. 4–13, the law of eqs. 14–18 and eq. 20's matrices and
 solve) runs over the W lanes at once as SIMD instructions, and what branches per condition (trips, filters,
 β, the checks, the commit) in scalar loops over the lanes. Why: the numpy tick costs 12–16 µs of CPU per
@@ -701,6 +703,131 @@ def _lanes_tick(s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, i
             event[i] = EV_COMMIT
 
 
+@_jit
+def _ticks(s0, s1, chunk, chunk_at, n, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, in_correct,
+           t_start, q_t, q_cmd, qd_cmd, d, m, grasp_point, arm, contact, sensor, noise, sos, lp_state, primed, adm,
+           adm_state, law, z_ref, n_ref, sc, st, prm, trace, slots, v, q_bad, gv22):  # fmt: skip
+    """Ticks s0, s0 + 1, … < s1 (with `_tick`'s arguments), until one leaves an event for Python or no
+    condition is alive; returns the tick to run next. Tick s's noise is chunk[i, s − chunk_at, :] for the n
+    conditions (the pads' stays 0). One call runs many ticks: a call from Python costs ~35 µs of unboxing its
+    ~90 arrays, a tick of 500 conditions ~750 µs."""
+    for s in range(s0, s1):
+        live = False
+        for i in range(alive.shape[0]):
+            if alive[i]:
+                live = True
+                break
+        if not live:
+            return s
+        k = s - chunk_at
+        for j in range(6):
+            for i in range(n):
+                noise[j, i] = chunk[i, k, j]
+        _tick(False, s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, in_correct, t_start, q_t, q_cmd,
+              qd_cmd, d, m, grasp_point, arm, contact, sensor, noise, sos, lp_state, primed, adm, adm_state, law,
+              z_ref, n_ref, sc, st, prm, trace, slots, v, q_bad, gv22)  # fmt: skip
+        for i in range(event.shape[0]):
+            if event[i] != EV_NONE:
+                return s + 1
+    return s1
+
+
+@_jit
+def _moves(done, home, q_pre, q_grasp, period_ns, dt, arm_cap, position_mode, limit, gain, tolerance, margin,
+           q_t, q_cmd, qd_cmd, end_tick, trip, trip_tick, trip_phase, trip_timeout, trip_q):  # fmt: skip
+    """engine._move_loop, each condition on its own (they do not interact): approach to q_pre, then
+    descend to q_grasp, on its simulated clock. Writes the arm's joints, the command, its velocity and the
+    moves' last tick, per condition; a condition that trips stops there with trip[i] = 1 (a move timed out,
+    trip_timeout[i] its timeout) or 2 (the next command leaves the joint limits less `margin`, trip_q[:, i]),
+    at trip_tick[i] in move trip_phase[i] (0: approach, 1: descend). `limit` (N,): the moves' speed cap."""
+    n = done.shape[0]
+    err = np.empty(7)
+    qd = np.empty(7)
+    for i in range(n):
+        if done[i]:
+            continue
+        for j in range(7):
+            q_t[j, i] = home[j]
+            q_cmd[j, i] = home[j]
+            qd_cmd[j, i] = 0.0
+        has_goal = False
+        phase = 0
+        start_t = math.nan
+        timeout = math.inf
+        g = 0
+        while True:
+            t_s = (g * period_ns[i]) * 1e-9
+            step_dt = dt[i] if g > 0 else 0.0
+            if step_dt > 0.0:  # drivers.sim.arm.advance_batch
+                for j in range(7):
+                    lim = arm_cap[j, i] * step_dt
+                    if position_mode[i] and has_goal:
+                        e = q_cmd[j, i] - q_t[j, i]
+                        q_t[j, i] = q_t[j, i] + (lim if e > lim else (-lim if e < -lim else e))
+                    else:
+                        q_t[j, i] = q_t[j, i] + qd_cmd[j, i] * step_dt
+            worst = 0.0
+            for j in range(7):
+                err[j] = (q_pre[j, i] if phase == 0 else q_grasp[j, i]) - q_t[j, i]
+                worst = _nmax(worst, abs(err[j]))
+            if start_t != start_t:  # a move's first tick: its timeout from this measurement
+                start_t = t_s
+                timeout = 3.0 * worst / limit[i] + 3.0
+            conv = worst < tolerance
+            if not conv and t_s - start_t > timeout:
+                trip[i], trip_tick[i], trip_phase[i], trip_timeout[i] = 1, g, phase, timeout
+                break
+            beyond = False
+            for j in range(7):
+                qd[j] = 0.0 if conv else _nmin(_nmax(gain * err[j], -limit[i]), limit[i])
+                trip_q[j, i] = q_cmd[j, i] + qd[j] * dt[i]
+            for jj in range(_LIMITED.shape[0]):
+                beyond = beyond or abs(trip_q[_LIMITED[jj], i]) > _LIMIT_HI[jj] - margin
+            if beyond:
+                trip[i], trip_tick[i], trip_phase[i] = 2, g, phase
+                break
+            for j in range(7):
+                q_cmd[j, i] = trip_q[j, i]
+                qd_cmd[j, i] = qd[j]
+            has_goal = True
+            if conv:
+                phase += 1
+                if phase == 2:
+                    end_tick[i] = g
+                    break
+                start_t = math.nan
+            g += 1
+
+
+def move_loop(prm, ends, q_pre, q_grasp):
+    """engine._move_loop on the compiled moves: the same arguments, results and ends."""
+    from runner.trial.phases import MOVE_GAIN_PER_S, MOVE_TOLERANCE_RAD, SPEED_MARGIN
+    from runner.trial.safety import SafetyMonitor
+
+    n = prm.n
+    q_t, q_cmd, qd_cmd, trip_q = (np.zeros((7, n)) for _ in range(4))
+    end_tick, trip_phase = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    trip, trip_tick = np.zeros(n, dtype=np.int64), np.full(n, np.iinfo(np.int64).max)
+    trip_timeout = np.zeros(n)
+    done = ends.done.copy()
+    # the constants as arguments: numba's cache, keyed on this file, would keep another file's old values
+    _moves(done, np.ascontiguousarray(kin.HOME_Q_RAD, dtype=float), np.ascontiguousarray(q_pre),
+           np.ascontiguousarray(q_grasp), np.asarray(prm.period_ns, dtype=np.int64), np.asarray(prm.dt, dtype=float),
+           np.ascontiguousarray(prm.arm_cap), np.asarray(prm.position_mode, dtype=np.bool_),
+           np.asarray(prm.move_cap * SPEED_MARGIN, dtype=float), MOVE_GAIN_PER_S, MOVE_TOLERANCE_RAD, PLAN_MARGIN_RAD,
+           q_t, q_cmd, qd_cmd, end_tick, trip, trip_tick, trip_phase, trip_timeout, trip_q)  # fmt: skip
+    names = ("approach", "descend")
+    for i in np.flatnonzero(trip).tolist():
+        if trip[i] == 1:
+            late = f"the arm did not reach its target in {trip_timeout[i]:.1f} s"
+            ends.end(i, "aborted", f"{names[trip_phase[i]]}: {late}")
+        else:
+            ends.end(i, "aborted", SafetyMonitor(prm.limits(i)).check_position(trip_q[:, i]) or "")
+    for i in np.flatnonzero(done).tolist():  # the plan failed: the arm stays home
+        q_t[:, i] = q_cmd[:, i] = kin.HOME_Q_RAD
+    return q_t, q_cmd, qd_cmd, end_tick, trip_tick
+
+
 def grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record):
     """engine._grasp_and_correct on the compiled tick: the same arguments, the same rows (and traces)."""
     from runner.trial.filters import LowPassBatch
@@ -755,17 +882,20 @@ def grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record):
     noise_s = np.zeros((6, npad))
     monitors: dict[int, SafetyMonitor] = {}
     blocks = NoiseBlocks(noise, n)
-    for s in range(steps):
-        if not alive.any():
-            break
-        noise_s[:, :n] = blocks.at(s)
-        args = (s, alive, event, ticks, periods, t_end, in_grasp, in_correct, t_start,
-                q_t, q_cmd, qd_cmd, d, m, grasp_point, arm, contact, sensor, noise_s,
-                sos, lp_state, primed, adm, adm_state, spin, z_ref, n_ref, sc, st, prm_t, trace, slots, v, q_bad,
-                gv22)  # fmt: skip
-        _tick(False, *args)
+    state = (alive, event, ticks, periods, t_end, in_grasp, in_correct, t_start, q_t, q_cmd, qd_cmd, d, m,
+             grasp_point, arm, contact, sensor, noise_s, sos, lp_state, primed, adm, adm_state, spin, z_ref, n_ref,
+             sc, st, prm_t, trace, slots, v, q_bad, gv22)  # fmt: skip
+    s_next = 0
+    while s_next < steps:
+        chunk, at = blocks.chunk(s_next)
+        chunk = np.ascontiguousarray(chunk.transpose(2, 0, 1))  # (N, ticks, 6): as drawn, no copy
+        s_next = _ticks(s_next, min(steps, at + chunk.shape[1]), chunk, at, n, *state)
         if not event.any():
-            continue
+            if alive.any():
+                continue
+            break
+        s = s_next - 1  # the tick that left the events
+        args = (s, *state)
         cleared = False
         for i in np.flatnonzero(event).tolist():  # what needs words, in the numpy loop's order of checks
             ev = event[i]
@@ -793,6 +923,7 @@ def grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record):
             _tick(True, *args)
             for i in np.flatnonzero(event == EV_FINISHED).tolist():
                 ends.end(i, "finished", "")
+                event[i] = EV_NONE
         alive[:n] = ~ends.done
     return _rows(prm, ends, {f: trace[k, :, :n] for k, f in enumerate(fields)}, fields, first_logged[:n],
                  last_logged[:n], first_tick, peak_tau[:n], peak_rate[:n], record)  # fmt: skip
