@@ -24,7 +24,8 @@ def last_revolution(theta_rad: np.ndarray, turns: float = 0.5) -> tuple[np.ndarr
     ok = np.isfinite(th)
     if th.size == 0 or not ok.all():
         return np.ones(th.size, dtype=bool), False
-    u = np.unwrap(th)
+    # np.unwrap changes nothing where no step reaches π (a logged, already unwrapped θ): then skip its passes
+    u = th if (np.abs(np.diff(th)) < math.pi).all() else np.unwrap(th)
     span = abs(u[-1] - u[0])
     window = 2 * math.pi * turns
     if span < window:

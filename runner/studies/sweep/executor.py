@@ -94,14 +94,19 @@ class LocalExecutor:
         self.description = f"local pool of {workers} processes"
         self.fn = fn
         self.pool = local_pool(workers)
+        self.started: Callable[[], None] = lambda: None  # called once the workers are forked (the first submit)
 
     def run(self, tasks: Sequence[BatchTask]) -> Iterator[tuple[BatchTask, Any]]:
         pending: dict[Future, BatchTask] = {}
         queue = list(tasks)
+        started = False
         while queue or pending:
             while queue and len(pending) < 2 * self.workers:  # a short queue: Ctrl-C loses little
                 task = queue.pop(0)
                 pending[self.pool.submit(self.fn, task)] = task
+            if not started:
+                started = True
+                self.started()
             done, _ = wait(list(pending), timeout=0.2, return_when=FIRST_COMPLETED)
             for fut in done:
                 yield pending.pop(fut), fut.result()

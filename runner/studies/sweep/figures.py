@@ -9,6 +9,7 @@ Cells and values pool the conditions of the other axes. Sampled designs (scatter
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 from collections.abc import Callable
@@ -55,6 +56,12 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def preload_plotting() -> None:
+    """Import what the figures draw with, ahead of them (a failed import is the figures' to report)."""
+    with contextlib.suppress(Exception):
+        _pyplot()
 
 
 def _save(fig, path: Path) -> Path:
@@ -153,6 +160,7 @@ def figures(df: pd.DataFrame, spec: SweepSpec, out: Path, *, jobs: int = 1) -> l
         return [draw(*args) for draw, args in drawings]
     from .executor import local_pool
 
+    _pyplot()  # here, so that the children start with it
     with local_pool(min(jobs, len(drawings))) as pool:
         gc.freeze()  # the children (forked at the first submit) then collect without walking, so copying, this heap
         try:

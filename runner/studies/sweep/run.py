@@ -13,6 +13,7 @@ resolved protocol) or another engine; the final table is then the uninterrupted 
 from __future__ import annotations
 
 import socket
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,7 +23,7 @@ from typing import Any
 from runner import __version__
 
 from . import design, engine, results
-from .executor import BatchTask, make_executor, run_task
+from .executor import BatchTask, LocalExecutor, make_executor, run_task
 from .spec import SpecError, SweepSpec
 
 ENGINES = ("batch", "trial")
@@ -47,6 +48,25 @@ class SweepOutcome:
     sim_s: float
     figures: list[Path] = field(default_factory=list)
     meta: dict[str, Any] = field(default_factory=dict)
+
+
+class _Preload:
+    """matplotlib imported in a thread of this process while the local pool's workers run the batches, so that
+    the report's figures, drawn in processes forked from this one, start with it (1 s, about a tenth of a
+    1000-condition sweep on 2 cores, was spent on it after the batches). The thread is joined before any fork."""
+
+    def __init__(self) -> None:
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        from .figures import preload_plotting
+
+        self._thread = threading.Thread(target=preload_plotting, name="valve-sweep-preload", daemon=True)
+        self._thread.start()
+
+    def join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
 
 
 def check(spec: SweepSpec, engine_name: str) -> int:
@@ -106,6 +126,9 @@ def run_sweep(
         (directory / "logs").mkdir(exist_ok=True)
         log_dir = str((directory / "logs").resolve())
     executor = make_executor(workers=workers, scheduler=scheduler, fn=fn)
+    plotting = _Preload()
+    if isinstance(executor, LocalExecutor):  # only once its workers are forked: a fork must not copy a half import
+        executor.started = plotting.start
     meta: dict[str, Any] = {
         "format": results.SWEEP_FORMAT, "name": spec.name, "spec": spec.to_json(), "spec_sha256": spec.sha256(),
         "protocol_sha256": spec.base_protocol().sha256(), "software_version": __version__, "engine": engine_name,
@@ -142,6 +165,7 @@ def run_sweep(
     meta.update(status="finished", wall_s=total_wall, this_run_wall_s=wall, counts=counts, simulated_correction_s=sim_s,
                 finished_unix=time.time())  # fmt: skip
     results.write_sweep_json(directory, meta)
+    plotting.join()
     from .figures import write_report
 
     figures = write_report(directory, spec, table, meta, jobs=executor.local_jobs)
