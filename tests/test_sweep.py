@@ -292,6 +292,26 @@ def test_the_compiled_moves_are_the_numpy_moves_bit_for_bit(agreement) -> None:
     assert {"approach", "descend", "commanded joint 2", "planning"} <= seen, seen
 
 
+def test_the_sensor_s_trips_during_the_moves_are_the_dry_run_s(tmp_path) -> None:
+    """The moves' samples are checked for the whole batch at once (`engine._move_samples`): a torque bias past
+    the protocol's limit trips on the first sample, a loud sensor at some sample of the approach or descent,
+    a quiet one never; the ends and their words are the per-trial dry run's."""
+    body = ('[axes]\n"sim.torque_noise_nm" = [0.0006, 0.45]\n'
+            '"sim.torque_bias_nm" = [[0.0, 0.0, 0.0], [0.0, 0.0, 1.7]]\ntilt_y0_deg = [-10.0, 5.0]\n')  # fmt: skip
+    conds = design.conditions(load_spec(_spec(tmp_path, body)))
+    items = [(c.protocol, c.trial) for c in conds]
+    batch, trial = engine.run_batch(items), engine.run_trials(items)
+    for c, rb, rt in zip(conds, batch.rows, trial.rows, strict=True):
+        assert (rb["outcome"], rb["reason"]) == (rt["outcome"], rt["reason"]), c.values
+    tripped = [(c.values, rb["reason"]) for c, rb in zip(conds, batch.rows, strict=True) if rb["outcome"] == "tripped"]
+    # all but the two quiet, unbiased ones, each before its correction began, the loud ones at different samples
+    assert [v for v, _ in tripped] == [c.values for c in conds if c.values["sim.torque_noise_nm"] > 0.1
+                                       or c.values["sim.torque_bias_nm"][2] > 0.0]  # fmt: skip
+    assert all(rb["correction_s"] == 0.0 for rb in batch.rows if rb["outcome"] == "tripped")
+    assert all("saturation" in r or "exceeds max_torque_nm" in r for _, r in tripped), tripped
+    assert len({r for v, r in tripped if v["sim.torque_noise_nm"] > 0.1}) == 4, tripped
+
+
 def test_the_lanes_sin_and_cos_are_libm_s_to_an_ulp() -> None:
     """The lanes' sin and cos (fdlibm's kernels after a Cody–Waite reduction by π/2) against numpy's, over the
     angles a joint reaches in a sweep and far beyond (|x| ≤ 1000 rad, 160 turns): within 1 ulp of the larger

@@ -365,6 +365,16 @@ class SensorNoiseBatch:
         """Condition i's next n rows (n, 6)."""
         return self._rngs[i].normal(0.0, 1.0, (n, 6)) * self._sigma[i]
 
+    def rows_padded(self, columns: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """`rows(i, counts[k])` for each condition i = columns[k], as (len(columns), max(counts), 6): each
+        condition's rows first, zeros after them (its generator advances by its own count only)."""
+        cols, counts = columns.tolist(), [int(c) for c in counts]
+        out = np.zeros((len(cols), max(counts, default=0), 6))
+        for j, (i, c) in enumerate(zip(cols, counts, strict=True)):
+            self._rngs[i].standard_normal(out=out[j, :c])  # normal(0, 1)'s draws, in place
+            out[j, :c] *= self._sigma[i]
+        return out
+
     def block(self, n: int, columns: np.ndarray) -> np.ndarray:
         """The next n rows of the conditions `columns`, as (n, 6, len(columns)): a view of (len(columns), n, 6),
         where each condition's draws land in place, contiguous (written across the conditions, they cost ~70 %

@@ -65,6 +65,7 @@ from .metrics import condition_metrics
 CONVERGED, NOT_CONVERGED, TRIPPED, ERROR = "converged", "not_converged", "tripped", "error"
 OUTCOMES = (CONVERGED, NOT_CONVERGED, TRIPPED, ERROR)
 NOISE_CHUNK = 256  # ticks of sensor noise drawn per condition at a time
+MOVE_SAMPLES_GROUP = 64  # conditions whose moves' samples are checked at once (~2.3 MB for 765 ticks)
 # The controller-state fields the batch engine records when asked (the names of the log's /controller/state)
 TRACE_FIELDS = ("t_s", "theta_rad", "n1", "n2", "tau_x_nm", "tau_y_nm", "beta", "V", "V_dot",
                 "tau_radius_filtered_nm", "correction_rate_rad_s")  # fmt: skip
@@ -339,21 +340,29 @@ def _move_loop(prm: _Params, ends: _Ends, q_pre, q_grasp):
 
 def _move_samples(prm: _Params, ends: _Ends, noise: SensorNoiseBatch, end_tick, trip_tick) -> None:
     """The sensor's samples of the moves (one per tick, ticks 0..end, the gripper open: bias and noise alone);
-    a trip there comes first (sense runs before a tick's command)."""
+    a trip there comes first (sense runs before a tick's command). `SimWrenchSensor`'s samples and
+    `check_sensor`'s tests, for MOVE_SAMPLES_GROUP conditions at a time."""
     never = np.iinfo(np.int64).max
-    for i in range(prm.n):
-        if ends.done[i] and trip_tick[i] == never:  # the plan failed: nothing ran
-            continue
-        last = int(min(end_tick[i], trip_tick[i]))
-        v = (0.0 + prm.bias[:, i][None]) + noise.rows(i, last + 1)
-        sat = (np.abs(v) >= prm.limit[:, i][None]).any(axis=1)
-        t = np.clip(v, -prm.limit[:, i], prm.limit[:, i])[:, 3:]
-        bad = sat | ~np.isfinite(t).all(axis=1) | (np.abs(t).max(axis=1) > prm.max_torque[i])
-        hits = np.flatnonzero(bad)
-        if hits.size:
-            k = int(hits[0])
-            ends.done[i] = False  # this trip comes before (or instead of) the one recorded
-            ends.end(i, "aborted", _sensor_reason(i, prm, SafetyMonitor(prm.limits(i)), bool(sat[k]), t[k]) or "")
+    ran = ~(ends.done & (trip_tick == never))  # where the plan failed nothing ran
+    counts = np.where(ran, np.minimum(end_tick, trip_tick) + 1, 0)
+    for g0 in range(0, prm.n, MOVE_SAMPLES_GROUP):
+        cols = np.arange(g0, min(prm.n, g0 + MOVE_SAMPLES_GROUP))
+        lim = prm.limit[:, cols].T[:, None, :]  # (conditions, 1, 6)
+        v = (0.0 + prm.bias[:, cols].T[:, None, :]) + noise.rows_padded(cols, counts[cols])  # zeros past the counts
+        # Which conditions may trip, over all their samples at once (a sample that trips is saturated, not finite
+        # or has a torque past the limit, so it is caught here); then sample by sample for those alone
+        a = np.abs(v)
+        maybe = (a >= lim).any(axis=(1, 2)) | ~np.isfinite(v).all(axis=(1, 2))
+        maybe |= a[..., 3:].max(axis=(1, 2), initial=0.0) > prm.max_torque[cols]
+        for j in np.flatnonzero(maybe).tolist():
+            i, vi, li = int(cols[j]), v[j, : counts[cols[j]]], lim[j]
+            sat = (np.abs(vi) >= li).any(axis=1)
+            t = np.clip(vi, -li, li)[:, 3:]
+            hits = np.flatnonzero(sat | ~np.isfinite(t).all(axis=1) | (np.abs(t).max(axis=1) > prm.max_torque[i]))
+            if hits.size:
+                k = int(hits[0])
+                ends.done[i] = False  # this trip comes before (or instead of) the one recorded
+                ends.end(i, "aborted", _sensor_reason(i, prm, SafetyMonitor(prm.limits(i)), bool(sat[k]), t[k]) or "")
 
 
 class NoiseBlocks:

@@ -49,25 +49,24 @@ def _is_numeric(s: pd.Series) -> bool:
     return pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s)
 
 
-def _pyplot():
-    import matplotlib
+def _figure(**kwargs):
+    """A matplotlib Figure of its own, drawn by Agg: no pyplot (its import, ~0.25 s here, and its global state
+    are for interactive work)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure(**kwargs)
 
 
 def preload_plotting() -> None:
     """Import what the figures draw with, ahead of them (a failed import is the figures' to report)."""
     with contextlib.suppress(Exception):
-        _pyplot()
+        import matplotlib.backends.backend_agg  # savefig's canvas for PNG
+        import matplotlib.figure  # noqa: F401
 
 
 def _save(fig, path: Path) -> Path:
     fig.set_layout_engine(None)  # tight_layout's placeholder engine makes savefig lay the figure out again
     fig.savefig(path)
-    _pyplot().close(fig)
     return path
 
 
@@ -79,11 +78,11 @@ def _tilt_cells(df: pd.DataFrame) -> tuple[list[np.ndarray], list[Any], list[Any
 
 
 def convergence_time_map(df: pd.DataFrame, path: Path) -> Path:
-    plt = _pyplot()
     keys, xs, ys = _tilt_cells(df)
     conv = _outcome_shares(df, keys)["converged"].unstack().reindex(index=ys, columns=xs)
     time_med = df["convergence_time_s"].groupby(keys).median().unstack().reindex(index=ys, columns=xs)
-    fig, ax = plt.subplots(figsize=(6.4, 5.2), dpi=120)
+    fig = _figure(figsize=(6.4, 5.2), dpi=120)
+    ax = fig.subplots()
     mesh = ax.pcolormesh(xs, ys, np.ma.masked_invalid(time_med.to_numpy()), shading="nearest", cmap="viridis")
     ax.set_facecolor("#d9d9d9")  # cells where nothing converged
     fig.colorbar(mesh, ax=ax, label="convergence time (s), median per cell")
@@ -97,10 +96,10 @@ def convergence_time_map(df: pd.DataFrame, path: Path) -> Path:
 
 
 def outcome_map(df: pd.DataFrame, path: Path) -> Path:
-    plt = _pyplot()
     keys, xs, ys = _tilt_cells(df)
     shares = _outcome_shares(df, keys)  # each cell's share of each outcome (one groupby, not one per outcome)
-    fig, axes = plt.subplots(1, len(OUTCOMES), figsize=(12, 3.4), dpi=110, sharey=True)
+    fig = _figure(figsize=(12, 3.4), dpi=110)
+    axes = fig.subplots(1, len(OUTCOMES), sharey=True)
     for ax, outcome in zip(axes, OUTCOMES, strict=True):
         share = shares[outcome].unstack().reindex(index=ys, columns=xs)
         mesh = ax.pcolormesh(xs, ys, share.to_numpy(), shading="nearest", cmap="Greys", vmin=0.0, vmax=1.0)
@@ -112,13 +111,13 @@ def outcome_map(df: pd.DataFrame, path: Path) -> Path:
 
 
 def axis_curve(df: pd.DataFrame, key: str, path: Path) -> Path:
-    plt = _pyplot()
     col = df[key]
     numeric = _is_numeric(col)
     level, order = _levels(col) if numeric else (col.astype(str), sorted(col.astype(str).unique()))
     share = _outcome_shares(df, level.to_numpy())["converged"].reindex(order)
     t = df["convergence_time_s"].groupby(level.to_numpy()).median().reindex(order)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    fig = _figure(figsize=(6.4, 4.0), dpi=120)
+    ax = fig.subplots()
     pos = order if numeric else list(range(len(order)))
     ax.plot(pos, share.to_numpy(), "o-", color=_COLORS["converged"], label="share converged")
     ax.set_ylim(-0.02, 1.02)
@@ -160,7 +159,7 @@ def figures(df: pd.DataFrame, spec: SweepSpec, out: Path, *, jobs: int = 1) -> l
         return [draw(*args) for draw, args in drawings]
     from .executor import local_pool
 
-    _pyplot()  # here, so that the children start with it
+    preload_plotting()  # here, so that the children start with it
     with local_pool(min(jobs, len(drawings))) as pool:
         gc.freeze()  # the children (forked at the first submit) then collect without walking, so copying, this heap
         try:

@@ -111,6 +111,8 @@ def _dls_svd(a, b, x):
 @_inline
 def _remainder_2pi(x):
     """engine._remainder_2pi (math.remainder(x, 2π), exactly)."""
+    if -math.pi <= x <= math.pi:  # what the spin's step between ticks is: fmod would return x, unchanged
+        return x
     r = np.fmod(x, _TWO_PI)
     return r - _TWO_PI if r > math.pi else (r + _TWO_PI if r < -math.pi else r)
 
@@ -512,7 +514,7 @@ def _tick(commit_only, s, alive, event, first_tick, period_ns, t_end_grasp, in_g
                   math.hypot(n1[i], n2[i]))  # TRACE_ORDER  # fmt: skip
         for f in range(12):
             if slots[f] >= 0:
-                trace[slots[f], s, i] = values[f]
+                trace[slots[f], i, s] = values[f]
         peak_tau[i] = _nmax(peak_tau[i], tau_xy[i])
         peak_rate[i] = _nmax(peak_rate[i], rate)
         if first_logged[i] < 0:
@@ -874,7 +876,9 @@ def grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record):
     prm_t = (c(prm.dt), c(prm.duration_s), c(prm.stop_radius), c(prm.stop_hold), c(prm.stop_min))
     fields = (*TRACE_FIELDS, "n_norm") if record else ("theta_rad", "tau_radius_filtered_nm", "n_norm")
     slots = np.array([fields.index(f) if f in fields else -1 for f in TRACE_ORDER], dtype=np.int64)
-    trace = np.full((len(fields), steps, npad), np.nan)
+    # each condition's trace contiguous (field, condition, tick): the rows read it per condition, and a tick's
+    # writes, strided, stay in cache (a line per condition and field)
+    trace = np.full((len(fields), npad, steps), np.nan)
     v, q_bad, gv22 = np.zeros((6, npad)), np.zeros(npad, dtype=bool), np.zeros(npad)
     event = np.zeros(npad, dtype=np.int64)
     qd, q_next, n1, n2 = sc[0], sc[1], sc[2], sc[3]
@@ -925,5 +929,5 @@ def grasp_and_correct(prm, ends, noise, q_t, q_cmd, qd_cmd, first_tick, record):
                 ends.end(i, "finished", "")
                 event[i] = EV_NONE
         alive[:n] = ~ends.done
-    return _rows(prm, ends, {f: trace[k, :, :n] for k, f in enumerate(fields)}, fields, first_logged[:n],
+    return _rows(prm, ends, {f: trace[k, :n].T for k, f in enumerate(fields)}, fields, first_logged[:n],
                  last_logged[:n], first_tick, peak_tau[:n], peak_rate[:n], record)  # fmt: skip
