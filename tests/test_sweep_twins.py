@@ -185,8 +185,8 @@ def test_the_tick_by_tick_solver_answers_as_dls_solve() -> None:
 
 
 def test_the_batched_noise_is_each_sensors_own_stream() -> None:
-    """SensorNoiseBatch's rows, padded rows and blocks, however they are interleaved, are the rows each `SimWrenchSensor`
-    draws from `default_rng(seed)`: six σ-scaled normals per sample, in order."""
+    """SensorNoiseBatch's rows, padded rows and blocks, however they are interleaved, are the rows each
+    `SimWrenchSensor` draws from `default_rng(seed)`: six σ-scaled normals per sample, in order."""
     seeds = [3, 0, 41, 7]
     sigma = RNG.uniform(1e-4, 1e-2, (len(seeds), 6))
     batch = SensorNoiseBatch(seeds, sigma)

@@ -17,8 +17,9 @@ engine._command_checks, and when that lets it through a second `_tick` call (`co
 
 Agreement: tests/test_sweep.py holds this loop to the numpy one and to the per-trial dry run (to rounding:
 the lanes' sin and cos are fdlibm's polynomials, not libm's calls; eq. 20 solves through aᵀa by Cholesky, not
-LAPACK's gesv), its lanes to each other (a condition's numbers do not depend on its block), and its solves and
-sin and cos to `kin.dls_solve` and libm.
+LAPACK's gesv; a 2-vector's norm is sqrt(x² + y²), not hypot), its lanes to each other (a condition's numbers
+do not depend on its block), its moves to the numpy moves bit for bit, and its solves and sin and cos to
+`kin.dls_solve` and libm.
 
 Why the scalar functions that are plain float arithmetic (control._omega_in_valve, _n_dot, _rate_per_beta,
 valve._frame_scalars, …) are written out here rather than compiled where they are: numba's cache is keyed on
@@ -69,6 +70,14 @@ def _nmin(a, b):
     if a != a or b != b:
         return math.nan
     return a if a <= b else b
+
+
+@_inline
+def _norm2(x, y):
+    """‖(x, y)‖, math.hypot's value to an ulp (the 1000 conditions of the bench's spec: the same ends and
+    convergence times, end values within 2.5e-16): libm's hypot is a call, three per condition-tick, ~8 % of a
+    batch. No overflow or underflow at these magnitudes (N·m, and n, the tangent of a tilt)."""
+    return math.sqrt(x * x + y * y)
 
 
 @_inline
@@ -511,7 +520,7 @@ def _tick(commit_only, s, alive, event, first_tick, period_ns, t_end_grasp, in_g
         theta_u[i] = theta[i] if first[i] else tu
         rate = beta[i] * rpb[i]
         values = (t_s, theta_u[i], n1[i], n2[i], tx[i], ty[i], beta[i], v_lyap[i], v_dot[i], radius[i], rate,
-                  math.hypot(n1[i], n2[i]))  # TRACE_ORDER  # fmt: skip
+                  _norm2(n1[i], n2[i]))  # TRACE_ORDER  # fmt: skip
         for f in range(12):
             if slots[f] >= 0:
                 trace[slots[f], i, s] = values[f]
@@ -641,8 +650,8 @@ def _lanes_tick(s, alive, event, first_tick, period_ns, t_end_grasp, in_grasp, i
                 else:
                     fy = xf
             primed[i] = True
-            radius[i] = math.hypot(fx, fy)
-            tau_xy[i] = math.hypot(tx[i], ty[i])
+            radius[i] = _norm2(fx, fy)
+            tau_xy[i] = _norm2(tx[i], ty[i])
             bt = beta0[i]  # AdmittanceBatch.beta
             if rate_limited[i]:
                 tau_ref[i] = _nmax(tau_ref[i], radius[i])
