@@ -185,18 +185,20 @@ def test_the_tick_by_tick_solver_answers_as_dls_solve() -> None:
 
 
 def test_the_batched_noise_is_each_sensors_own_stream() -> None:
-    """SensorNoiseBatch's rows, padded rows and blocks, however they are interleaved, are the rows each
-    `SimWrenchSensor` draws from `default_rng(seed)`: six σ-scaled normals per sample, in order."""
+    """SensorNoiseBatch's padded rows and blocks, however they are interleaved and whichever conditions they
+    draw for, are the rows each `SimWrenchSensor` draws from `default_rng(seed)`: six σ-scaled normals per
+    sample, in order."""
     seeds = [3, 0, 41, 7]
     sigma = RNG.uniform(1e-4, 1e-2, (len(seeds), 6))
     batch = SensorNoiseBatch(seeds, sigma)
-    got = [[batch.rows(i, 5 + i)] for i in range(len(seeds))]  # the moves' draws: a different count each
-    counts = np.array([3, 0, 7, 1])
-    padded = batch.rows_padded(np.arange(len(seeds)), counts)  # and again, for all at once
-    assert padded.shape == (len(seeds), 7, 6)
-    for i, c in enumerate(counts):
-        got[i].append(padded[i, :c])
-        assert not padded[i, c:].any()  # zeros after a condition's own rows
+    got: list[list[np.ndarray]] = [[] for _ in seeds]
+    # the moves' draws: a different count each, for some of the conditions, then for all
+    for columns, counts in (([1, 3], [6, 8]), ([0, 1, 2, 3], [3, 0, 7, 1])):
+        padded = batch.rows_padded(np.array(columns), np.array(counts))
+        assert padded.shape == (len(columns), max(counts), 6)
+        for j, (i, c) in enumerate(zip(columns, counts, strict=True)):
+            got[i].append(padded[j, :c])
+            assert not padded[j, c:].any()  # zeros after a condition's own rows
     for n in (256, 3, 256):
         block = batch.block(n, np.arange(len(seeds)))
         assert block.shape == (n, 6, len(seeds))

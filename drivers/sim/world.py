@@ -361,12 +361,8 @@ class SensorNoiseBatch:
         self._rngs = [np.random.default_rng(int(s)) for s in seeds]
         self._sigma = np.asarray(sigma, dtype=float)  # (N, 6)
 
-    def rows(self, i: int, n: int) -> np.ndarray:
-        """Condition i's next n rows (n, 6)."""
-        return self._rngs[i].normal(0.0, 1.0, (n, 6)) * self._sigma[i]
-
     def rows_padded(self, columns: np.ndarray, counts: np.ndarray) -> np.ndarray:
-        """`rows(i, counts[k])` for each condition i = columns[k], as (len(columns), max(counts), 6): each
+        """The next counts[k] rows of each condition columns[k], as (len(columns), max(counts), 6): each
         condition's rows first, zeros after them (its generator advances by its own count only)."""
         cols, counts = columns.tolist(), [int(c) for c in counts]
         out = np.zeros((len(cols), max(counts, default=0), 6))

@@ -755,12 +755,12 @@ def _moves(done, home, q_pre, q_grasp, period_ns, dt, arm_cap, position_mode, li
     err = np.empty(7)
     qd = np.empty(7)
     for i in range(n):
-        if done[i]:
-            continue
         for j in range(7):
             q_t[j, i] = home[j]
             q_cmd[j, i] = home[j]
             qd_cmd[j, i] = 0.0
+        if done[i]:  # the plan failed: the arm stays home
+            continue
         has_goal = False
         phase = 0
         start_t = math.nan
@@ -816,12 +816,13 @@ def move_loop(prm, ends, q_pre, q_grasp):
     from runner.trial.safety import SafetyMonitor
 
     n = prm.n
-    q_t, q_cmd, qd_cmd, trip_q = (np.zeros((7, n)) for _ in range(4))
+    q_t, q_cmd, qd_cmd, trip_q = (np.empty((7, n)) for _ in range(4))
     end_tick, trip_phase = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
     trip, trip_tick = np.zeros(n, dtype=np.int64), np.full(n, np.iinfo(np.int64).max)
     trip_timeout = np.zeros(n)
     done = ends.done.copy()
-    # the constants as arguments: numba's cache, keyed on this file, would keep another file's old values
+    # phases.py's constants as arguments: numba's cache, keyed on this file, would keep their old values (the
+    # joint limits are this file's globals, as in the tick)
     _moves(done, np.ascontiguousarray(kin.HOME_Q_RAD, dtype=float), np.ascontiguousarray(q_pre),
            np.ascontiguousarray(q_grasp), np.asarray(prm.period_ns, dtype=np.int64), np.asarray(prm.dt, dtype=float),
            np.ascontiguousarray(prm.arm_cap), np.asarray(prm.position_mode, dtype=np.bool_),
@@ -834,8 +835,6 @@ def move_loop(prm, ends, q_pre, q_grasp):
             ends.end(i, "aborted", f"{names[trip_phase[i]]}: {late}")
         else:
             ends.end(i, "aborted", SafetyMonitor(prm.limits(i)).check_position(trip_q[:, i]) or "")
-    for i in np.flatnonzero(done).tolist():  # the plan failed: the arm stays home
-        q_t[:, i] = q_cmd[:, i] = kin.HOME_Q_RAD
     return q_t, q_cmd, qd_cmd, end_tick, trip_tick
 
 

@@ -59,14 +59,18 @@ class _Preload:
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
-        from .figures import preload_plotting
-
-        self._thread = threading.Thread(target=preload_plotting, name="valve-sweep-preload", daemon=True)
+        self._thread = threading.Thread(target=_import_plotting, name="valve-sweep-preload", daemon=True)
         self._thread.start()
 
     def join(self) -> None:
         if self._thread is not None:
             self._thread.join()
+
+
+def _import_plotting() -> None:
+    from .figures import preload_plotting  # pandas, in this thread too
+
+    preload_plotting()
 
 
 def check(spec: SweepSpec, engine_name: str) -> int:
